@@ -1,0 +1,1 @@
+"""Decision makers: heuristic controllers, Bernstein trajectories and their optimiser, learned policies."""

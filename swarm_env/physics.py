@@ -1,0 +1,225 @@
+"""Pure batched physics of MODEL.md: forces, damage kernel, attrition factors, saturation.
+
+All functions take batched tensors (leading dimension B, engagements) and return new tensors;
+nothing is modified in place, so every function is differentiable with torch autograd. The
+:class:`~swarm_env.simulator.Simulator` composes them; nothing else in the project integrates
+physics.
+
+Pair sums use the Gram form ``|x_i - x_j|^2 = |x_i|^2 + |x_j|^2 - 2 x_i . x_j`` and
+``sum_j w_ij (x_i - x_j) = x_i sum_j w_ij - (W x)_i`` so that only scalar (B, N, N) pair
+matrices are formed (never (B, N, N, 3) difference vectors), in engagement chunks sized to stay
+in cache. Coordinates are centred on each engagement's swarm centroid first (the forces are
+translation invariant), which keeps the float32 rounding of the Gram form near 1e-5 in r^2 for
+swarms of radius ~10; use float64 where more is needed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .scenario import Scenario
+
+__all__ = [
+    "Evaluation",
+    "Params",
+    "damage_kernel",
+    "evaluate",
+    "g_cohesion",
+    "g_repulsion",
+    "saturate",
+]
+
+_SQRT2 = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class Params:
+    """Scalar constants of the physics, derived from a :class:`Scenario` in one place."""
+
+    alpha_i: float
+    d0: float
+    d1_sq: float
+    alpha_d: float
+    s0: float
+    s0_sq: float
+    k_leader: float
+    damping: float
+    a_max: float
+    r_min_sq: float
+    lambda_a: float
+    lambda_d: float
+    kernel_a: float  # 1 / (sigma_a * sqrt 2): Phi(r^2 / sigma_a) = erfc(r^2 * kernel_a)
+    kernel_d: float
+    dt: float
+    u_max: float
+    v_max: float | None
+    threshold: float
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> Params:
+        return cls(
+            alpha_i=sc.alpha_cohesion,
+            d0=sc.d0,
+            d1_sq=sc.d1**2,
+            alpha_d=sc.alpha_repulsion,
+            s0=sc.s0,
+            s0_sq=sc.s0**2,
+            k_leader=sc.k_leader,
+            damping=sc.damping,
+            a_max=sc.attacker_max_accel,
+            r_min_sq=sc.r_min**2,
+            lambda_a=sc.lambda_a,
+            lambda_d=sc.lambda_d,
+            kernel_a=1.0 / (sc.sigma_a * _SQRT2),
+            kernel_d=1.0 / (sc.sigma_d * _SQRT2),
+            dt=sc.dt,
+            u_max=sc.defender_max_accel,
+            v_max=sc.defender_max_speed,
+            threshold=sc.survival_threshold,
+        )
+
+
+# -- scalar laws (used by the kernels below and by the tests) ---------------------------------
+def g_cohesion(r: torch.Tensor, alpha: float, d0: float, d1: float, r_min: float) -> torch.Tensor:
+    """g_I(r) = alpha (d0 / r^2 - 1 / r) for r < d1, else 0; r clamped at r_min. Positive repels."""
+    rc = r.clamp(min=r_min)
+    return torch.where(r < d1, alpha * (d0 / rc**2 - 1.0 / rc), torch.zeros_like(r))
+
+
+def g_repulsion(r: torch.Tensor, alpha: float, s0: float, r_min: float) -> torch.Tensor:
+    """g_d(r) = alpha (s0 / r^2 - 1 / r) for r < s0, else 0; r clamped at r_min. Purely repulsive."""
+    rc = r.clamp(min=r_min)
+    return torch.where(r < s0, alpha * (s0 / rc**2 - 1.0 / rc), torch.zeros_like(r))
+
+
+def damage_kernel(x: torch.Tensor) -> torch.Tensor:
+    """Phi(x) = erfc(x / sqrt 2): Phi(0) = 1, decreasing in x >= 0."""
+    return torch.erfc(x / _SQRT2)
+
+
+def saturate(a: torch.Tensor, a_max: float) -> torch.Tensor:
+    """Scale each 3-vector of ``a`` so its norm is at most ``a_max`` (direction kept)."""
+    n2 = (a * a).sum(-1, keepdim=True)
+    return a * (a_max * n2.clamp(min=a_max * a_max).rsqrt())
+
+
+# -- the one pairwise evaluation per step -----------------------------------------------------
+@dataclass(frozen=True)
+class Evaluation:
+    """Everything one configuration (positions, weights, alive flags at one time) determines.
+
+    Attributes:
+        force: (B, N, 3) position-dependent attacker acceleration F (cohesion + defender
+            repulsion + leader pull), before damping and saturation.
+        log_att: (B, N) sum_k log(1 - d_att_ik e_k dt): log of each attacker's survival factor.
+        log_def: (B, M) sum_i log(1 - d_def_ki e_i dt).
+        log_hvu: (B,) sum_i log(1 - d_hvu_i e_i dt).
+    """
+
+    force: torch.Tensor
+    log_att: torch.Tensor
+    log_def: torch.Tensor
+    log_hvu: torch.Tensor
+
+
+def _chunk_size(n: int, m: int) -> int:
+    # keep one (chunk, N, N + M) float block around 1 MB so the elementwise passes run in cache
+    return max(1, (1 << 19) // max(1, n * (n + m)))
+
+
+def evaluate(
+    p: Params,
+    x: torch.Tensor,
+    s: torch.Tensor,
+    h: torch.Tensor,
+    c_att: torch.Tensor,
+    c_def: torch.Tensor,
+    e_att: torch.Tensor,
+    e_def: torch.Tensor,
+) -> Evaluation:
+    """Forces and attrition log-factors of one configuration.
+
+    Args:
+        p: physics constants.
+        x: (B, N, 3) attacker positions; s: (B, M, 3) defender positions; h: (B, 3) HVU.
+        c_att, c_def: (B, N), (B, M) force weights c of the interacting agents (mode rule).
+        e_att, e_def: (B, N), (B, M) shooter weights e (mode rule).
+    """
+    b, n, _ = x.shape
+    m = s.shape[1]
+    step = _chunk_size(n, m)
+    if b <= step:
+        return _evaluate(p, x, s, h, c_att, c_def, e_att, e_def)
+    parts = [
+        _evaluate(p, x[i : i + step], s[i : i + step], h[i : i + step], c_att[i : i + step],
+                  c_def[i : i + step], e_att[i : i + step], e_def[i : i + step])
+        for i in range(0, b, step)
+    ]
+    return Evaluation(*(torch.cat(t) for t in zip(*((e.force, e.log_att, e.log_def, e.log_hvu) for e in parts))))
+
+
+# Phi(x) = erfc(x / sqrt 2) below the smallest normal float is a denormal, and denormal
+# arithmetic is ~20x slower on CPUs. The kernel argument erfc(z) is therefore capped at z_cap,
+# where erfc(z_cap) is already negligible: erfc(8) = 1.1e-29 (float32), erfc(25) = 8.3e-274
+# (float64). The error this adds to any rate is at most lambda * erfc(z_cap).
+_ERFC_CAP = {torch.float32: 8.0, torch.float64: 25.0}
+
+
+def _kernel(z: torch.Tensor) -> torch.Tensor:
+    return torch.erfc(z.clamp(max=_ERFC_CAP.get(z.dtype, 8.0)))
+
+
+def _below(r2: torch.Tensor, bound: float) -> torch.Tensor:
+    """Float 0/1 mask of ``r2 < bound`` (a float ``out=`` comparison: bool masks are slow on CPU)."""
+    out = torch.empty_like(r2, requires_grad=False)
+    return torch.lt(r2.detach(), bound, out=out)
+
+
+def _pair_weights(r2: torch.Tensor, r_min_sq: float, cutoff_sq: float, r_zero: float) -> torch.Tensor:
+    """(r_zero / r^2 - 1 / r) / r for r^2 < cutoff_sq, else 0, with r clamped at r_min.
+
+    This is g(r) / r without its alpha (folded into the weights by the caller).
+    """
+    inv = r2.clamp(min=r_min_sq).rsqrt() * _below(r2, cutoff_sq)
+    inv2 = inv * inv
+    return torch.addcmul(-inv2, inv2, inv, value=r_zero)
+
+
+def _evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
+    centre = x.mean(1, keepdim=True)
+    xc = x - centre
+    sc = s - centre
+    hc = h - centre[:, 0]
+    sq = (xc * xc).sum(-1)  # (B, N)
+
+    # cohesion: sum_j c_j g_I(r_ij) / r_ij (x_i - x_j) over j != i; the Gram form
+    # x_i sum_j w_ij c_j - sum_j w_ij c_j x_j comes from one bmm against [c x, c]
+    r2 = torch.baddbmm(sq[:, :, None] + sq[:, None, :], xc, xc.transpose(1, 2), alpha=-2.0)
+    r2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # j = i: excluded by the cut-off, inv = 0
+    w = _pair_weights(r2, p.r_min_sq, p.d1_sq, p.d0)
+    ca = (p.alpha_i * c_att)[..., None]
+    agg = torch.bmm(w, torch.cat([xc * ca, ca], -1))
+    force = xc * agg[..., 3:] - agg[..., :3]
+
+    # leader pull K h_i / |h_i| and HVU damage
+    hx = hc[:, None, :] - xc  # (B, N, 3)
+    rh2 = (hx * hx).sum(-1)
+    force = force + hx * (p.k_leader * rh2.clamp(min=p.r_min_sq).rsqrt())[..., None]
+    log_hvu = torch.log1p(_kernel(rh2 * p.kernel_a) * (-(p.lambda_a * p.dt) * e_att)).sum(-1)
+
+    if s.shape[1] == 0:
+        return Evaluation(force, torch.zeros_like(sq), s.new_zeros(s.shape[:2]), log_hvu)
+
+    # attacker-defender pairs: repulsion (herding) and both damage rates
+    ss = (sc * sc).sum(-1)
+    r2 = torch.baddbmm(sq[:, :, None] + ss[:, None, :], xc, sc.transpose(1, 2), alpha=-2.0).clamp(min=0.0)
+    w = _pair_weights(r2, p.r_min_sq, p.s0_sq, p.s0)
+    cd = (p.alpha_d * c_def)[..., None]
+    agg = torch.bmm(w, torch.cat([sc * cd, cd], -1))
+    force = force + xc * agg[..., 3:] - agg[..., :3]
+    log_att = torch.log1p(_kernel(r2 * p.kernel_d) * (-(p.lambda_d * p.dt) * e_def)[:, None, :]).sum(-1)
+    log_def = torch.log1p(_kernel(r2 * p.kernel_a) * (-(p.lambda_a * p.dt) * e_att)[:, :, None]).sum(1)
+    return Evaluation(force, log_att, log_def, log_hvu)

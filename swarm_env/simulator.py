@@ -1,0 +1,519 @@
+"""The batched engagement simulator: B engagements of MODEL.md at once, in torch.
+
+Example::
+
+    >>> import torch
+    >>> from swarm_env import Simulator, load_scenario
+    >>> sim = Simulator(load_scenario("small_20v5", mode="P0"), batch_size=64, seed=0)
+    >>> state = sim.reset()
+    >>> state = sim.step(torch.zeros(64, 5, 3))          # defender accelerations
+    >>> hist = sim.rollout()                             # on to t_final, stationary defenders
+    >>> hist.hvu_q[-1].mean()                            # fraction of realisations where the HVU lives
+
+Mode rules (MODEL.md, "The four modes"):
+
+=====  =====================  ===================  ==========================================
+mode   force weight c         shooter weight e     removal
+=====  =====================  ===================  ==========================================
+P1     1                      Q                    never
+P2     Q                      Q                    never
+P3     1[Q >= 0.5]            1[Q >= 0.5]          below 0.5: stops, Q freezes, not fired at
+P0     alive flag             alive flag           random: destroyed with prob 1 - r_j
+=====  =====================  ===================  ==========================================
+
+Readings of MODEL.md taken here (also in the README):
+
+* Dead (P0) and dropped (P3) agents keep their position and have zero velocity from the time
+  they die ("dead defenders stop").
+* In P3 the HVU's ``hvu_alive`` is the threshold indicator, but its Q is *not* frozen below
+  0.5: the HVU never acts, moves or fires, and freezing its Q would cap the objective
+  1 - Q_0(t_f) at 0.5. Attackers and defenders follow the threshold rule exactly.
+* Randomness is counter based (:mod:`swarm_env.rng`): engagement b's layout and P0 draws depend
+  only on its own seed, so batches are equal to single runs and comparisons are paired.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields, replace
+
+import torch
+
+from . import rng
+from .physics import Evaluation, Params, evaluate, saturate
+from .scenario import Scenario, load_scenario
+
+__all__ = ["Controller", "Rollout", "SimState", "Simulator"]
+
+Controller = Callable[["SimState"], torch.Tensor]
+"""Anything that maps the batched state to defender accelerations (B, M, 3)."""
+
+
+@dataclass(frozen=True)
+class SimState:
+    """Batched state of B engagements at one time (all tensors, batch first).
+
+    In P0 the ``*_q`` are the alive flags as floats; in P3 ``*_alive`` is the threshold
+    indicator; in P1 and P2 every ``*_alive`` stays true. ``hvu_log_q`` is log Q_0 accumulated
+    from its factors (it does not underflow where Q_0 does; in P0 it is 0 or -inf).
+    """
+
+    t: torch.Tensor  # (B,)
+    step: torch.Tensor  # (B,) int64 physics steps since reset
+    attacker_pos: torch.Tensor  # (B, N, 3)
+    attacker_vel: torch.Tensor
+    attacker_q: torch.Tensor  # (B, N)
+    attacker_alive: torch.Tensor  # (B, N) bool
+    defender_pos: torch.Tensor  # (B, M, 3)
+    defender_vel: torch.Tensor
+    defender_q: torch.Tensor  # (B, M)
+    defender_alive: torch.Tensor
+    hvu_pos: torch.Tensor  # (B, 3)
+    hvu_q: torch.Tensor  # (B,)
+    hvu_alive: torch.Tensor  # (B,)
+    hvu_log_q: torch.Tensor  # (B,)
+
+    def detach(self) -> SimState:
+        return SimState(**{f.name: getattr(self, f.name).detach() for f in fields(self)})
+
+    def index(self, ids: torch.Tensor | slice | int) -> SimState:
+        """The sub-batch ``ids`` (kept batched)."""
+        if isinstance(ids, int):
+            ids = slice(ids, ids + 1)
+        return SimState(**{f.name: getattr(self, f.name)[ids] for f in fields(self)})
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Recorded history, time major: index 0 is the state the rollout started from.
+
+    Attributes:
+        t: (T+1,) times of engagement 0 (all engagements share the grid in a rollout).
+        hvu_q: (T+1, B); attacker_q: (T+1, B, N); defender_q: (T+1, B, M).
+        hvu_log_q: (T+1, B) accumulated log Q_0 (differentiable; the hazard is its negative).
+        attacker_pos, defender_pos: (T+1, B, N|M, 3) when recorded, else None.
+        final: the state at the end.
+    """
+
+    t: torch.Tensor
+    hvu_q: torch.Tensor
+    attacker_q: torch.Tensor
+    defender_q: torch.Tensor
+    hvu_log_q: torch.Tensor
+    attacker_pos: torch.Tensor | None
+    defender_pos: torch.Tensor | None
+    final: SimState
+
+
+class Simulator:
+    """B engagements of one scenario, stepped together.
+
+    Args:
+        scenario: a :class:`Scenario`, or a name / path / dict for :func:`load_scenario`.
+        batch_size: number of engagements B.
+        seed: int (engagement b is keyed by ``(seed, b)``), a sequence of B ints (engagement b is
+            keyed by ``(seed[b], 0)``, so ``Simulator(sc, 1, seed=s)`` equals engagement b of a
+            batch seeded ``[..., s, ...]``), or None for OS entropy. Never touches the global RNGs.
+        device: torch device.
+        dtype: float dtype of the state (float32 default, float64 for references).
+        mode: overrides ``scenario.mode``.
+
+    The integrator is velocity Verlet with exactly one pairwise evaluation per step: the
+    evaluation of the configuration at t_{k+1} (forces and attrition factors) is kept and used
+    as step k+1's evaluation at t_k.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario | str | dict,
+        batch_size: int = 1,
+        seed: int | Sequence[int] | None = None,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        mode: str | None = None,
+    ) -> None:
+        sc = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
+        if mode is not None:
+            sc = sc.replace(mode=mode)
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        self.scenario = sc
+        self.mode = sc.mode
+        self.batch_size = batch_size
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.params = Params.from_scenario(sc)
+        self.n_attackers = sc.n_attackers
+        self.n_defenders = sc.n_defenders
+        self.n_steps = sc.n_steps
+        self.dt = sc.dt
+        self._keys = torch.zeros(batch_size, dtype=torch.int64, device=self.device)
+        self._episode = torch.full((batch_size,), -1, dtype=torch.int64, device=self.device)
+        self._set_keys(seed if seed is not None else rng.fresh_seed(), torch.arange(batch_size))
+        self._state: SimState | None = None
+        self._eval: Evaluation | None = None
+        self._layout_cache: dict[str, torch.Tensor] = {}
+
+    # -- seeding ------------------------------------------------------------------------------
+    def _set_keys(self, seed: int | Sequence[int], ids: torch.Tensor) -> None:
+        ids_list = ids.tolist()
+        if isinstance(seed, int) and not isinstance(seed, bool):
+            keys = [rng.engagement_key(seed, i) for i in ids_list]
+        else:
+            seeds = list(seed)
+            if len(seeds) != len(ids_list):
+                raise ValueError(f"seed: expected {len(ids_list)} seeds (one per engagement), got {len(seeds)}")
+            keys = [rng.engagement_key(int(s), 0) for s in seeds]
+        self._keys[ids.to(self.device)] = torch.tensor(keys, dtype=torch.int64, device=self.device)
+        self._episode[ids.to(self.device)] = -1
+
+    # -- public state -------------------------------------------------------------------------
+    @property
+    def state(self) -> SimState:
+        if self._state is None:
+            raise RuntimeError("Simulator.state before reset(): call reset() first")
+        return self._state
+
+    @property
+    def done(self) -> torch.Tensor:
+        """(B,) bool: the engagement has reached t_final."""
+        return self.state.step >= self.n_steps
+
+    # -- mode rules ---------------------------------------------------------------------------
+    def _weights(self, st: SimState) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Force weights c and shooter weights e of attackers and defenders (MODEL.md table)."""
+        if self.mode == "P1":
+            return torch.ones_like(st.attacker_q), torch.ones_like(st.defender_q), st.attacker_q, st.defender_q
+        if self.mode == "P2":
+            return st.attacker_q, st.defender_q, st.attacker_q, st.defender_q
+        ca = st.attacker_alive.to(self.dtype)
+        cd = st.defender_alive.to(self.dtype)
+        return ca, cd, ca, cd
+
+    def _evaluate(self, st: SimState) -> Evaluation:
+        ca, cd, ea, ed = self._weights(st)
+        return evaluate(self.params, st.attacker_pos, st.defender_pos, st.hvu_pos, ca, cd, ea, ed)
+
+    # -- reset --------------------------------------------------------------------------------
+    def _broadcast(self, name: str, value, shape: tuple[int, ...]) -> torch.Tensor:
+        v = torch.as_tensor(value, dtype=self.dtype, device=self.device)
+        if v.shape == shape[1:]:
+            v = v.expand(shape)
+        if v.shape != shape:
+            raise ValueError(f"{name}: expected shape {tuple(shape)} or {tuple(shape[1:])}, got {tuple(v.shape)}")
+        if not torch.isfinite(v).all():
+            raise ValueError(f"{name}: contains NaN or infinite values")
+        return v
+
+    def _layout(self, ids: torch.Tensor, hvu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Seeded initial layout (MODEL.md, Default scenarios) for engagements ``ids``."""
+        sc = self.scenario
+        k = len(ids)
+        keys, ep = self._keys[ids], self._episode[ids]
+        axis = torch.tensor(sc.attacker_direction, dtype=torch.float64)
+        axis = axis / axis.norm()
+        # orthonormal basis around the axis
+        helper = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+        if abs(float(axis @ helper)) > 0.9:
+            helper = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+        e1 = torch.linalg.cross(axis, helper)
+        e1 = e1 / e1.norm()
+        e2 = torch.linalg.cross(axis, e1)
+        axis, e1, e2 = (v.to(self.dtype).to(self.device) for v in (axis, e1, e2))
+        n, m = self.n_attackers, self.n_defenders
+        u = rng.uniform(keys, ep, rng.STREAM_ATTACKER_LAYOUT, 0, 3 * n, torch.float64).to(self.dtype).view(k, n, 3)
+        centre = hvu + sc.attacker_distance * axis
+        att = centre[:, None, :] + (u - 0.5) * sc.attacker_spread
+        u = rng.uniform(keys, ep, rng.STREAM_DEFENDER_LAYOUT, 0, 2 * m, torch.float64).to(self.dtype).view(k, m, 2)
+        cos_max = math.cos(math.radians(sc.defender_cap_angle))
+        cos_t = 1.0 - u[..., 0] * (1.0 - cos_max)  # uniform on the cap
+        sin_t = (1.0 - cos_t * cos_t).clamp(min=0.0).sqrt()
+        phi = 2.0 * math.pi * u[..., 1]
+        dirs = (cos_t[..., None] * axis + sin_t[..., None] * (torch.cos(phi)[..., None] * e1 + torch.sin(phi)[..., None] * e2))
+        dfd = hvu[:, None, :] + sc.defender_radius * dirs
+        return att, dfd
+
+    def reset(
+        self,
+        seed: int | Sequence[int] | None = None,
+        *,
+        env_ids: torch.Tensor | Sequence[int] | None = None,
+        attacker_pos=None,
+        attacker_vel=None,
+        defender_pos=None,
+        defender_vel=None,
+        hvu_pos=None,
+    ) -> SimState:
+        """Start new engagements; returns the (whole batch's) state.
+
+        Args:
+            seed: reseed (int or one int per reset engagement); None continues each engagement's
+                stream with a new episode (a new layout and new P0 draws).
+            env_ids: reset only these engagements (the others keep their state); default all.
+            attacker_pos, attacker_vel: (K, N, 3) or (N, 3) broadcast, K the number reset.
+            defender_pos, defender_vel: (K, M, 3) or (M, 3). hvu_pos: (K, 3) or (3,).
+            Explicit values override the seeded layout (the default HVU is ``scenario.hvu_pos``).
+        """
+        b = self.batch_size
+        ids = torch.arange(b) if env_ids is None else torch.as_tensor(env_ids, dtype=torch.int64).flatten().cpu()
+        if ids.numel() and (ids.min() < 0 or ids.max() >= b):
+            raise ValueError(f"env_ids must lie in [0, {b}), got {ids.tolist()}")
+        if seed is not None:
+            self._set_keys(seed, ids)
+        dev_ids = ids.to(self.device)
+        self._episode[dev_ids] += 1
+        k, n, m = len(ids), self.n_attackers, self.n_defenders
+        hvu = (self._broadcast("hvu_pos", hvu_pos, (k, 3)) if hvu_pos is not None
+               else torch.tensor(self.scenario.hvu_pos, dtype=self.dtype, device=self.device).expand(k, 3))
+        att, dfd = self._layout(dev_ids, hvu)
+        if attacker_pos is not None:
+            att = self._broadcast("attacker_pos", attacker_pos, (k, n, 3))
+        if defender_pos is not None:
+            dfd = self._broadcast("defender_pos", defender_pos, (k, m, 3))
+        zeros = torch.zeros((), dtype=self.dtype, device=self.device)
+        av = self._broadcast("attacker_vel", attacker_vel, (k, n, 3)) if attacker_vel is not None else zeros.expand(k, n, 3)
+        dv = self._broadcast("defender_vel", defender_vel, (k, m, 3)) if defender_vel is not None else zeros.expand(k, m, 3)
+        opts = dict(dtype=self.dtype, device=self.device)
+        fresh = SimState(
+            t=torch.zeros(k, **opts),
+            step=torch.zeros(k, dtype=torch.int64, device=self.device),
+            attacker_pos=att.clone(),
+            attacker_vel=av.clone(),
+            attacker_q=torch.ones(k, n, **opts),
+            attacker_alive=torch.ones(k, n, dtype=torch.bool, device=self.device),
+            defender_pos=dfd.clone(),
+            defender_vel=dv.clone(),
+            defender_q=torch.ones(k, m, **opts),
+            defender_alive=torch.ones(k, m, dtype=torch.bool, device=self.device),
+            hvu_pos=hvu.clone(),
+            hvu_q=torch.ones(k, **opts),
+            hvu_alive=torch.ones(k, dtype=torch.bool, device=self.device),
+            hvu_log_q=torch.zeros(k, **opts),
+        )
+        fresh_eval = self._evaluate(fresh)
+        if env_ids is None or self._state is None:
+            if env_ids is not None and k != b:
+                raise RuntimeError("the first reset() must reset every engagement (env_ids=None)")
+            self._state, self._eval = fresh, fresh_eval
+        else:
+            self._state = _scatter(self._state, dev_ids, fresh)
+            self._eval = _scatter(self._eval, dev_ids, fresh_eval)
+        return self._state
+
+    # -- step ---------------------------------------------------------------------------------
+    def _check_input(self, name: str, value, shape: tuple[int, ...]) -> torch.Tensor:
+        v = torch.as_tensor(value, device=self.device)
+        if not v.is_floating_point():
+            v = v.to(self.dtype)
+        if v.dtype != self.dtype:
+            v = v.to(self.dtype)
+        if v.shape != shape:
+            raise ValueError(f"{name}: expected shape {shape} (batch, defenders, 3), got {tuple(v.shape)}")
+        bad = ~torch.isfinite(v)
+        if bad.any():
+            b_i, k_i = (int(i) for i in bad.nonzero()[0][:2])
+            raise ValueError(f"{name}: NaN or infinite value for defender {k_i} of engagement {b_i}")
+        return v
+
+    def step(self, u=None, *, defender_pos=None, defender_vel=None) -> SimState:
+        """Advance every engagement by one physics step dt.
+
+        Args:
+            u: (B, M, 3) defender accelerations, clipped componentwise to +-u_max; None is zero.
+            defender_pos: instead of ``u``, the prescribed defender positions at t_{k+1}
+                (open loop, e.g. a Bernstein trajectory); ``defender_vel`` optionally their
+                velocities (default: the finite difference over the step).
+
+        Raises:
+            RuntimeError: before reset, or when an engagement has already reached t_final.
+            ValueError: wrong shape, NaN or infinite input; the state is left untouched.
+        """
+        st = self.state
+        if bool((st.step >= self.n_steps).any()):
+            done = (st.step >= self.n_steps).nonzero().flatten().tolist()
+            raise RuntimeError(
+                f"engagement(s) {done[:10]} already reached t_final = {self.scenario.t_final}; "
+                "reset them (reset() or reset(env_ids=...)) before stepping again"
+            )
+        shape = (self.batch_size, self.n_defenders, 3)
+        if u is not None and defender_pos is not None:
+            raise ValueError("give either u (accelerations) or defender_pos (prescribed positions), not both")
+        if defender_pos is not None:
+            defender_pos = self._check_input("defender_pos", defender_pos, shape)
+            if defender_vel is not None:
+                defender_vel = self._check_input("defender_vel", defender_vel, shape)
+        elif u is not None:
+            u = self._check_input("u", u, shape)
+        self._state, self._eval = self._advance(st, self._eval, u, defender_pos, defender_vel)
+        return self._state
+
+    def _advance(self, st: SimState, ev: Evaluation, u, s_next, w_next) -> tuple[SimState, Evaluation]:
+        p = self.params
+        dt = p.dt
+        mode = self.mode
+        masked = mode in ("P0", "P3")
+
+        # 1-2. attackers: half kick and drift with F_k (the cached evaluation at t_k)
+        v_half = st.attacker_vel + (0.5 * dt) * saturate(ev.force - p.damping * st.attacker_vel, p.a_max)
+        x_next = st.attacker_pos + dt * v_half
+        if masked:
+            x_next = torch.where(st.attacker_alive[..., None], x_next, st.attacker_pos)
+
+        # 3. defenders: double integrator under u, or the prescribed trajectory
+        if s_next is None:
+            if u is None:
+                u = torch.zeros_like(st.defender_pos)
+            u = u.clamp(-p.u_max, p.u_max)
+            w_new = st.defender_vel + dt * u
+            if p.v_max is not None:
+                w_new = saturate(w_new, p.v_max)
+                s_next = st.defender_pos + (0.5 * dt) * (st.defender_vel + w_new)
+            else:
+                s_next = st.defender_pos + dt * st.defender_vel + (0.5 * dt * dt) * u
+            w_next = w_new
+        elif w_next is None:
+            w_next = (s_next - st.defender_pos) / dt
+        if masked:
+            s_next = torch.where(st.defender_alive[..., None], s_next, st.defender_pos)
+
+        # 4. attrition (factors from the configuration at t_k) and removals
+        if mode == "P0":
+            draws = rng.uniform(self._keys, self._episode, rng.STREAM_P0, st.step, 1 + self.n_attackers + self.n_defenders, self.dtype)
+            n = self.n_attackers
+            hvu_alive = st.hvu_alive & (draws[:, 0] < torch.exp(ev.log_hvu))
+            att_alive = st.attacker_alive & (draws[:, 1 : 1 + n] < torch.exp(ev.log_att))
+            def_alive = st.defender_alive & (draws[:, 1 + n :] < torch.exp(ev.log_def))
+            att_q, def_q, hvu_q = att_alive.to(self.dtype), def_alive.to(self.dtype), hvu_alive.to(self.dtype)
+            hvu_log_q = torch.log(hvu_q)
+        else:
+            log_att, log_def = ev.log_att, ev.log_def
+            if mode == "P3":  # dropped agents are not fired at: their Q freezes
+                log_att = torch.where(st.attacker_alive, log_att, 0.0)
+                log_def = torch.where(st.defender_alive, log_def, 0.0)
+            att_q = st.attacker_q * torch.exp(log_att)
+            def_q = st.defender_q * torch.exp(log_def)
+            hvu_log_q = st.hvu_log_q + ev.log_hvu
+            hvu_q = st.hvu_q * torch.exp(ev.log_hvu)
+            if mode == "P3":
+                thr = p.threshold
+                att_alive = st.attacker_alive & (att_q >= thr)
+                def_alive = st.defender_alive & (def_q >= thr)
+                hvu_alive = hvu_q >= thr
+            else:
+                att_alive, def_alive, hvu_alive = st.attacker_alive, st.defender_alive, st.hvu_alive
+
+        if masked:
+            w_next = torch.where(def_alive[..., None], w_next, 0.0)
+        nxt = SimState(
+            t=st.t + dt,
+            step=st.step + 1,
+            attacker_pos=x_next,
+            attacker_vel=v_half,  # completed below
+            attacker_q=att_q,
+            attacker_alive=att_alive,
+            defender_pos=s_next,
+            defender_vel=w_next,
+            defender_q=def_q,
+            defender_alive=def_alive,
+            hvu_pos=st.hvu_pos,
+            hvu_q=hvu_q,
+            hvu_alive=hvu_alive,
+            hvu_log_q=hvu_log_q,
+        )
+        # 5. F_{k+1} on the new configuration; second half kick
+        ev_next = self._evaluate(nxt)
+        v_next = v_half + (0.5 * dt) * saturate(ev_next.force - p.damping * v_half, p.a_max)
+        if masked:
+            v_next = torch.where(att_alive[..., None], v_next, 0.0)
+        return replace(nxt, attacker_vel=v_next), ev_next
+
+    # -- rollout ------------------------------------------------------------------------------
+    def rollout(
+        self,
+        controller: Controller | None = None,
+        *,
+        defender_pos: torch.Tensor | None = None,
+        defender_vel: torch.Tensor | None = None,
+        n_steps: int | None = None,
+        record_positions: bool = False,
+        reset: bool = False,
+        seed: int | Sequence[int] | None = None,
+    ) -> Rollout:
+        """Run on from the current state and record the history.
+
+        Args:
+            controller: callable ``state -> u`` (B, M, 3), called every physics step; None with no
+                ``defender_pos`` means stationary defenders (u = 0).
+            defender_pos: prescribed positions on the step grid, (T+1, M, 3) or (T+1, B, M, 3)
+                where row j is the position at the rollout's j-th time (row 0 is not used: the
+                current positions stand). Gradients flow to it in P1, P2 and P3.
+            defender_vel: matching velocities (optional, observational only).
+            n_steps: steps to take; default to t_final (or ``len(defender_pos) - 1``).
+            record_positions: also record attacker and defender positions.
+            reset: call ``reset(seed)`` first.
+        """
+        if reset or self._state is None:
+            self.reset(seed)
+        st = self.state
+        remaining = int((self.n_steps - st.step).min())
+        if defender_pos is not None:
+            if controller is not None:
+                raise ValueError("give either a controller or defender_pos, not both")
+            traj = torch.as_tensor(defender_pos, dtype=self.dtype, device=self.device)
+            if traj.dim() == 3:
+                traj = traj[:, None].expand(-1, self.batch_size, -1, -1)
+            if traj.dim() != 4 or traj.shape[1:] != (self.batch_size, self.n_defenders, 3):
+                raise ValueError(
+                    f"defender_pos: expected (T+1, M, 3) or (T+1, B, M, 3) with B={self.batch_size}, "
+                    f"M={self.n_defenders}; got {tuple(traj.shape)}"
+                )
+            n_steps = traj.shape[0] - 1 if n_steps is None else n_steps
+            if n_steps > traj.shape[0] - 1:
+                raise ValueError(f"defender_pos has {traj.shape[0] - 1} steps, fewer than n_steps={n_steps}")
+            vel = None
+            if defender_vel is not None:
+                vel = torch.as_tensor(defender_vel, dtype=self.dtype, device=self.device)
+                if vel.dim() == 3:
+                    vel = vel[:, None].expand(-1, self.batch_size, -1, -1)
+        n_steps = remaining if n_steps is None else int(n_steps)
+        if n_steps > remaining:
+            raise ValueError(f"n_steps={n_steps} would run past t_final ({remaining} steps remain)")
+        rec = {k: [getattr(st, k)] for k in ("hvu_q", "attacker_q", "defender_q", "hvu_log_q")}
+        pos_a, pos_d = ([st.attacker_pos], [st.defender_pos]) if record_positions else (None, None)
+        ev = self._eval
+        t0 = st.t[0]
+        for j in range(1, n_steps + 1):
+            if defender_pos is not None:
+                st, ev = self._advance(st, ev, None, traj[j], None if vel is None else vel[j])
+            else:
+                u = None if controller is None else self._check_input("controller output", controller(st), st.defender_pos.shape)
+                st, ev = self._advance(st, ev, u, None, None)
+            for k, lst in rec.items():
+                lst.append(getattr(st, k))
+            if record_positions:
+                pos_a.append(st.attacker_pos)
+                pos_d.append(st.defender_pos)
+        self._state, self._eval = st, ev
+        t = t0 + self.dt * torch.arange(n_steps + 1, dtype=self.dtype, device=self.device)
+        return Rollout(
+            t=t,
+            hvu_q=torch.stack(rec["hvu_q"]),
+            attacker_q=torch.stack(rec["attacker_q"]),
+            defender_q=torch.stack(rec["defender_q"]),
+            hvu_log_q=torch.stack(rec["hvu_log_q"]),
+            attacker_pos=torch.stack(pos_a) if record_positions else None,
+            defender_pos=torch.stack(pos_d) if record_positions else None,
+            final=st,
+        )
+
+
+def _scatter(old, ids: torch.Tensor, new):
+    """Copy of dataclass ``old`` with rows ``ids`` replaced by ``new`` (no in-place change of old)."""
+    out = {}
+    for f in fields(old):
+        a = getattr(old, f.name)
+        out[f.name] = a.index_copy(0, ids, getattr(new, f.name).to(a.dtype))
+    return type(old)(**out)

@@ -1,0 +1,1 @@
+"""The swarm command line: simulate, optimize, train, evaluate, compare, render, bench."""
