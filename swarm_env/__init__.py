@@ -2,7 +2,7 @@
 
 from .physics import Params
 from .scenario import MODES, Scenario, ScenarioError, available_scenarios, load_scenario
-from .simulator import Controller, Rollout, SimState, Simulator
+from .simulator import Controller, Rollout, SimState, Simulator, initial_layout
 
 __all__ = [
     "MODES",
@@ -14,6 +14,7 @@ __all__ = [
     "SimState",
     "Simulator",
     "available_scenarios",
+    "initial_layout",
     "load_scenario",
 ]
 __version__ = "0.1.0"

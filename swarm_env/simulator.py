@@ -44,10 +44,16 @@ from . import rng
 from .physics import Evaluation, Params, evaluate, saturate
 from .scenario import Scenario, load_scenario
 
-__all__ = ["Controller", "Rollout", "SimState", "Simulator"]
+__all__ = ["Controller", "Rollout", "SimState", "Simulator", "initial_layout"]
 
 Controller = Callable[["SimState"], torch.Tensor]
-"""Anything that maps the batched state to defender accelerations (B, M, 3)."""
+"""Anything that maps the batched state to defender accelerations (B, M, 3).
+
+A controller with the attribute ``open_loop = True`` instead returns the prescribed defender
+positions at t_{k+1} (B, M, 3) (for example a Bernstein trajectory); ``rollout`` then steps with
+``step(defender_pos=...)``. A controller may define ``reset(sim)``: ``rollout`` calls it after
+resetting the simulator, and evaluation code calls it after every reset.
+"""
 
 
 @dataclass(frozen=True)
@@ -445,8 +451,9 @@ class Simulator:
         """Run on from the current state and record the history.
 
         Args:
-            controller: callable ``state -> u`` (B, M, 3), called every physics step; None with no
-                ``defender_pos`` means stationary defenders (u = 0).
+            controller: callable ``state -> u`` (B, M, 3), called every physics step (an
+                ``open_loop`` controller returns positions instead, see :data:`Controller`); None
+                with no ``defender_pos`` means stationary defenders (u = 0).
             defender_pos: prescribed positions on the step grid, (T+1, M, 3) or (T+1, B, M, 3)
                 where row j is the position at the rollout's j-th time (row 0 is not used: the
                 current positions stand). Gradients flow to it in P1, P2 and P3.
@@ -457,6 +464,9 @@ class Simulator:
         """
         if reset or self._state is None:
             self.reset(seed)
+            if controller is not None and hasattr(controller, "reset"):
+                controller.reset(self)
+        open_loop = bool(getattr(controller, "open_loop", False))
         st = self.state
         remaining = int((self.n_steps - st.step).min())
         if defender_pos is not None:
@@ -488,6 +498,9 @@ class Simulator:
         for j in range(1, n_steps + 1):
             if defender_pos is not None:
                 st, ev = self._advance(st, ev, None, traj[j], None if vel is None else vel[j])
+            elif open_loop:
+                pos = self._check_input("controller positions", controller(st), st.defender_pos.shape)
+                st, ev = self._advance(st, ev, None, pos, None)
             else:
                 u = None if controller is None else self._check_input("controller output", controller(st), st.defender_pos.shape)
                 st, ev = self._advance(st, ev, u, None, None)
@@ -508,6 +521,19 @@ class Simulator:
             defender_pos=torch.stack(pos_d) if record_positions else None,
             final=st,
         )
+
+
+def initial_layout(
+    scenario: Scenario, seed: int, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The seeded initial layout of one engagement: attacker (N, 3) and defender (M, 3) positions.
+
+    Pass them to ``reset(attacker_pos=..., defender_pos=...)`` of a batch to run many P0
+    realisations from one layout (paired comparisons of controllers).
+    """
+    sim = Simulator(scenario, batch_size=1, seed=seed, device=device, dtype=dtype)
+    st = sim.reset()
+    return st.attacker_pos[0].clone(), st.defender_pos[0].clone()
 
 
 def _scatter(old, ids: torch.Tensor, new):

@@ -1,0 +1,1 @@
+"""Subcommands of ``swarm`` (one module each; see :mod:`train.cli`)."""
