@@ -1,0 +1,154 @@
+"""Environment throughput: the ParallelEnv (B = 1), mpe2's simple_tag_v3, and the batched VecEnv.
+
+Run (mpe2 lives in a separate venv that sees the project's packages; never a project dependency)::
+
+    python3 -m venv .venv-bench
+    echo "$PWD/.venv/lib/python3.11/site-packages" > .venv-bench/lib/python3.11/site-packages/main_venv.pth
+    .venv-bench/bin/pip install mpe2
+    .venv-bench/bin/python benchmarks/bench_env.py            # add --json out.json for the numbers
+
+Measured, all in the same process (so on the same machine load):
+
+* ``ParallelEnv`` env-steps/s (decisions of 0.5 s = 10 physics steps) on ``small_20v5`` and
+  ``paper_100v25``; agent-steps/s = env-steps/s x M (the learning defenders).
+* mpe2 ``simple_tag_v3`` (continuous actions, 2 obstacles) with the same number of agents as our
+  learning defenders (M) and as our simulated bodies (N + M); all its agents learn, so its
+  agent-steps/s = env-steps/s x agents. One mpe2 env step is one physics step.
+* ``HVUDefenseVecEnv`` (shared-policy layout) at B = 256: agent-steps/s = B x M / step time.
+
+Torch runs single-threaded by default (``--threads``): at B = 1 extra threads only add overhead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def _timeit(step, min_time: float, min_iters: int) -> tuple[float, int]:
+    """Seconds per call of ``step`` (after 2 warm-up calls)."""
+    step()
+    step()
+    n, t0 = 0, time.perf_counter()
+    while n < min_iters or time.perf_counter() - t0 < min_time:
+        step()
+        n += 1
+    return (time.perf_counter() - t0) / n, n
+
+
+def bench_parallel(scenario: str, min_time: float) -> dict:
+    from swarm_env.hvu_defense_v0 import parallel_env
+
+    env = parallel_env(scenario=scenario, mode="P2")
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    m = len(env.possible_agents)
+
+    def step():
+        if not env.agents:
+            env.reset()
+        env.step({a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents})
+
+    sec, n = _timeit(step, min_time, 5)
+    return {"env": f"ParallelEnv {scenario}", "agents": m, "env_steps_per_s": 1 / sec, "agent_steps_per_s": m / sec,
+            "physics_steps_per_env_step": env.config.action_repeat, "iters": n}
+
+
+def bench_mpe(n_agents: int, min_time: float) -> dict | None:
+    try:
+        from mpe2 import simple_tag_v3
+    except ImportError:
+        return None
+    n_good = max(1, n_agents // 5)
+    n_adv = n_agents - n_good
+    env = simple_tag_v3.parallel_env(num_good=n_good, num_adversaries=n_adv, num_obstacles=2, max_cycles=10**9,
+                                     continuous_actions=True)
+    env.reset(seed=0)
+    for i, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(i)
+
+    def step():
+        if not env.agents:
+            env.reset()
+        env.step({a: env.action_space(a).sample() for a in env.agents})
+
+    sec, n = _timeit(step, min_time, 3)
+    return {"env": f"mpe2 simple_tag_v3 ({n_good} good + {n_adv} adv)", "agents": n_agents, "env_steps_per_s": 1 / sec,
+            "agent_steps_per_s": n_agents / sec, "physics_steps_per_env_step": 1, "iters": n}
+
+
+def bench_vec(scenario: str, n_envs: int, min_time: float) -> dict:
+    from swarm_env.vec_env import HVUDefenseVecEnv
+
+    venv = HVUDefenseVecEnv(n_envs, layout="shared", scenario=scenario, mode="P2")
+    venv.seed(0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (venv.num_envs, 3)).astype(np.float32)
+
+    def step():
+        venv.step(acts)
+
+    sec, n = _timeit(step, min_time, 3)
+    return {"env": f"VecEnv {scenario} B={n_envs}", "agents": venv.num_envs, "env_steps_per_s": 1 / sec,
+            "agent_steps_per_s": venv.num_envs / sec, "physics_steps_per_env_step": venv.config.action_repeat,
+            "iters": n}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--min-time", type=float, default=3.0, help="seconds per measurement")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--vec-envs", type=int, default=256)
+    p.add_argument("--json", default=None, help="also write the rows as JSON here")
+    args = p.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from swarm_env import load_scenario
+
+    rows = []
+    for sc_name in ("small_20v5", "paper_100v25"):
+        sc = load_scenario(sc_name)
+        ours = bench_parallel(sc_name, args.min_time)
+        rows.append(ours)
+        for n in sorted({sc.n_defenders, sc.n_attackers + sc.n_defenders}):
+            r = bench_mpe(n, args.min_time)
+            if r is None:
+                print("mpe2 is not installed: see this script's docstring (a separate .venv-bench; never a "
+                      "dependency of the project)", file=sys.stderr)
+                break
+            r["compare_to"] = ours["env"]
+            r["ours_per_agent_step_speedup"] = ours["agent_steps_per_s"] / r["agent_steps_per_s"]
+            rows.append(r)
+        vec = bench_vec(sc_name, args.vec_envs, args.min_time)
+        vec["speedup_per_agent_step_vs_parallel"] = vec["agent_steps_per_s"] / ours["agent_steps_per_s"]
+        rows.append(vec)
+
+    print(f"torch {torch.__version__}, {args.threads} thread(s); ParallelEnv/VecEnv mode P2; env step = one decision")
+    print(f"| {'environment':<44} | {'agents':>6} | {'env-steps/s':>11} | {'agent-steps/s':>13} | note |")
+    print(f"|{'-' * 46}|{'-' * 8}|{'-' * 13}|{'-' * 15}|------|")
+    for r in rows:
+        note = ""
+        if "ours_per_agent_step_speedup" in r:
+            note = f"ours / this per agent-step: {r['ours_per_agent_step_speedup']:.2f}x"
+        if "speedup_per_agent_step_vs_parallel" in r:
+            note = f"{r['speedup_per_agent_step_vs_parallel']:.1f}x the ParallelEnv per agent-step"
+        print(f"| {r['env']:<44} | {r['agents']:>6} | {r['env_steps_per_s']:>11.1f} | {r['agent_steps_per_s']:>13.0f} | {note} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,270 @@
+"""Episode logic shared by every face: options, decision steps, reward, termination, truncation.
+
+The ParallelEnv (B = 1), the centralised Gymnasium env (B = 1) and the SB3 VecEnv (B
+engagements) all hold one :class:`EngagementCore` and call the same :meth:`EngagementCore.decide`;
+nothing here loops over engagements.
+
+Rules (MODEL.md, "Objective"; the issue's episode rules):
+
+* One decision holds the (clipped) defender accelerations for ``action_repeat`` physics steps;
+  when t_final is not a multiple of it, the last decision takes only the remaining steps.
+* Team reward of a decision: ``Q_0(after) - Q_0(before)`` (its undiscounted episode sum is
+  ``-(1 - Q_0(t_f))``), plus ``shaping_attackers * (decrease of sum attacker Q)`` minus
+  ``shaping_defenders * (decrease of sum defender Q)``. In P0 the Q are the alive flags.
+* Termination of a whole engagement: P0 when the HVU is destroyed or every attacker is; P3
+  when every attacker has dropped below the threshold (nothing can change any more); never in
+  P1 and P2. A single defender terminates when it is destroyed (P0) or drops (P3).
+* Truncation: at t_final, or after ``max_cycles`` decisions, unless terminated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from .observations import ObservationSpec
+from .scenario import Scenario, load_scenario
+from .simulator import SimState, Simulator
+
+__all__ = ["DecisionResult", "EngagementCore", "EnvConfig", "make_config"]
+
+DECISION_SECONDS = 0.5
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Resolved options of an environment (every face takes the same keyword arguments)."""
+
+    scenario: Scenario
+    action_repeat: int
+    obs: ObservationSpec
+    shaping_attackers: float = 0.0
+    shaping_defenders: float = 0.0
+    max_cycles: int | None = None
+    device: str = "cpu"
+    dtype: torch.dtype = torch.float32
+
+    @property
+    def mode(self) -> str:
+        return self.scenario.mode
+
+    @property
+    def n_decisions(self) -> int:
+        """Decisions from t = 0 to t_final (the last one may be short)."""
+        return -(-self.scenario.n_steps // self.action_repeat)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario.to_dict(),
+            "action_repeat": self.action_repeat,
+            "k_attackers": self.obs.k_attackers,
+            "k_defenders": self.obs.k_defenders,
+            "shaping_attackers": self.shaping_attackers,
+            "shaping_defenders": self.shaping_defenders,
+            "max_cycles": self.max_cycles,
+        }
+
+
+ENV_OPTIONS = (
+    "scenario", "mode", "action_repeat", "k_attackers", "k_defenders", "shaping_attackers",
+    "shaping_defenders", "max_cycles", "obs_clip", "device", "dtype",
+)
+
+
+def make_config(
+    scenario: Scenario | str | dict | None = "small_20v5",
+    mode: str | None = None,
+    action_repeat: int | None = None,
+    k_attackers: int = 8,
+    k_defenders: int = 4,
+    shaping_attackers: float = 0.0,
+    shaping_defenders: float = 0.0,
+    max_cycles: int | None = None,
+    obs_clip: float = 10.0,
+    device: str = "cpu",
+    dtype: torch.dtype = torch.float32,
+    **overrides: Any,
+) -> EnvConfig:
+    """Resolve the keyword arguments every face accepts.
+
+    Args:
+        scenario: a scenario name, YAML path, mapping or :class:`Scenario`.
+        mode: "P0" ... "P3" (default the scenario's).
+        action_repeat: physics steps per decision (default ``round(0.5 / dt)``, a decision
+            every 0.5 s).
+        k_attackers, k_defenders: observation sizes (nearest attackers / other defenders).
+        shaping_attackers, shaping_defenders: optional shaping weights (default 0).
+        max_cycles: truncate after this many decisions (default: at t_final only).
+        obs_clip: scaled positions and velocities are clipped to +-obs_clip.
+        device, dtype: of the simulator.
+        **overrides: any :class:`Scenario` field (``t_final=5``, ``n_attackers=10``, ...).
+
+    Raises:
+        TypeError: an unknown keyword (named, with the known ones).
+        ValueError: an invalid value.
+    """
+    unknown = sorted(k for k in overrides if k not in Scenario.model_fields)
+    if unknown:
+        raise TypeError(
+            f"unknown keyword argument(s) {', '.join(repr(k) for k in unknown)}: not an environment option "
+            f"({', '.join(ENV_OPTIONS)}) nor a Scenario field ({', '.join(Scenario.model_fields)})"
+        )
+    if mode is not None:
+        overrides["mode"] = mode
+    sc = load_scenario(scenario, **overrides)
+    if action_repeat is None:
+        action_repeat = max(1, round(DECISION_SECONDS / sc.dt))
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
+        raise ValueError(f"action_repeat must be a positive int (physics steps per decision), got {action_repeat!r}")
+    if max_cycles is not None and (isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1):
+        raise ValueError(f"max_cycles must be a positive int or None, got {max_cycles!r}")
+    for name, w in (("shaping_attackers", shaping_attackers), ("shaping_defenders", shaping_defenders)):
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or w != w or abs(w) == float("inf"):
+            raise ValueError(f"{name} must be a finite number, got {w!r}")
+    obs = ObservationSpec.from_scenario(sc, k_attackers=k_attackers, k_defenders=k_defenders, clip=obs_clip)
+    return EnvConfig(sc, action_repeat, obs, float(shaping_attackers), float(shaping_defenders), max_cycles,
+                     str(device), dtype)
+
+
+@dataclass(frozen=True)
+class DecisionResult:
+    """Outcome of one decision for each of the B engagements (tensors, batch first).
+
+    Attributes:
+        before, after: states at the start and end of the decision.
+        reward: (B,) float64 team reward.
+        terminated: (B,) the whole engagement terminated.
+        truncated: (B,) t_final or max_cycles reached (and not terminated).
+        active_before, active_after: (B, M) defenders that act (P0: alive, P3: above the
+            threshold, P1/P2: all).
+        died: (B, M) defenders that stopped being active during this decision.
+    """
+
+    before: SimState
+    after: SimState
+    reward: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    active_before: torch.Tensor
+    active_after: torch.Tensor
+    died: torch.Tensor
+
+    @property
+    def ended(self) -> torch.Tensor:
+        return self.terminated | self.truncated
+
+
+class EngagementCore:
+    """B engagements with the decision-level episode rules (see the module docstring)."""
+
+    def __init__(self, config: EnvConfig, batch_size: int = 1, seed: int | Sequence[int] | None = None) -> None:
+        self.config = config
+        self.sim = Simulator(config.scenario, batch_size=batch_size, seed=seed, device=config.device, dtype=config.dtype)
+        self.batch_size = batch_size
+        self.mode = config.scenario.mode
+        self.u_max = float(config.scenario.defender_max_accel)
+        self.decisions = torch.zeros(batch_size, dtype=torch.int64)
+        self._started = False
+
+    @property
+    def started(self) -> bool:
+        return self._started
+
+    @property
+    def state(self) -> SimState:
+        return self.sim.state
+
+    def active(self, state: SimState | None = None) -> torch.Tensor:
+        st = self.sim.state if state is None else state
+        if self.mode in ("P0", "P3"):
+            return st.defender_alive
+        return torch.ones_like(st.defender_alive)
+
+    def reset(self, seed: int | Sequence[int] | None = None, env_ids: torch.Tensor | None = None) -> SimState:
+        st = self.sim.reset(seed, env_ids=env_ids)
+        if env_ids is None:
+            self.decisions.zero_()
+        else:
+            self.decisions[env_ids] = 0
+        self._started = True
+        return st
+
+    def terminal(self, st: SimState) -> torch.Tensor:
+        """(B,) engagements in a terminal state (the module docstring's rules)."""
+        if self.mode == "P0":
+            return ~st.hvu_alive | ~st.attacker_alive.any(-1)
+        if self.mode == "P3":
+            return ~st.attacker_alive.any(-1)
+        return torch.zeros_like(st.hvu_alive)
+
+    def reward(self, before: SimState, after: SimState) -> torch.Tensor:
+        r = after.hvu_q.double() - before.hvu_q.double()
+        cfg = self.config
+        if cfg.shaping_attackers:
+            r = r + cfg.shaping_attackers * (before.attacker_q.double().sum(-1) - after.attacker_q.double().sum(-1))
+        if cfg.shaping_defenders:
+            r = r - cfg.shaping_defenders * (before.defender_q.double().sum(-1) - after.defender_q.double().sum(-1))
+        return r
+
+    def remaining_steps(self) -> torch.Tensor:
+        return self.sim.n_steps - self.sim.state.step
+
+    def decide(self, a: torch.Tensor) -> DecisionResult:
+        """One decision for all engagements.
+
+        Args:
+            a: (B, M, 3) finite normalised actions (already validated by the face); clipped to
+                [-1, 1], scaled by u_max; ignored for inactive defenders.
+        """
+        if not self._started:
+            raise RuntimeError("step() before reset(): call reset() first")
+        before = self.sim.state
+        rem = self.remaining_steps()
+        n_sub = torch.clamp(rem, max=self.config.action_repeat)
+        if bool((n_sub != n_sub[0]).any()):
+            raise RuntimeError(
+                "engagements of the batch need different numbers of physics steps in this decision "
+                f"({sorted(set(n_sub.tolist()))}); t_final must be a multiple of action_repeat * dt for a batch"
+            )
+        n = int(n_sub[0])
+        if n <= 0:
+            raise RuntimeError("the episode has ended (t_final reached): call reset() first")
+        active_before = self.active(before)
+        u = a.to(dtype=self.sim.dtype, device=self.sim.device).clamp(-1.0, 1.0) * self.u_max
+        u = u * active_before[..., None].to(u.dtype)
+        for _ in range(n):
+            self.sim.step(u)
+        after = self.sim.state
+        self.decisions += 1
+        terminated = self.terminal(after)
+        truncated = self.sim.done.cpu()
+        if self.config.max_cycles is not None:
+            truncated = truncated | (self.decisions >= self.config.max_cycles)
+        truncated = truncated & ~terminated.cpu()
+        active_after = self.active(after)
+        return DecisionResult(
+            before=before,
+            after=after,
+            reward=self.reward(before, after),
+            terminated=terminated.cpu(),
+            truncated=truncated,
+            active_before=active_before.cpu(),
+            active_after=active_after.cpu(),
+            died=(active_before & ~active_after).cpu(),
+        )
+
+
+def survivors(st: SimState) -> dict[str, Any]:
+    """Info of engagement 0 of ``st``: HVU Q and the survivors (Python numbers)."""
+    return {
+        "hvu_q": float(st.hvu_q[0]),
+        "hvu_alive": bool(st.hvu_alive[0]),
+        "attackers_alive": int(st.attacker_alive[0].sum()),
+        "defenders_alive": int(st.defender_alive[0].sum()),
+        "attackers_q_sum": float(st.attacker_q[0].sum()),
+        "defenders_q_sum": float(st.defender_q[0].sum()),
+        "t": float(st.t[0]),
+    }

@@ -1,0 +1,114 @@
+"""Centralised Gymnasium environment: one controller for all M defenders.
+
+=====================  =================================================================
+Registered id          ``gymnasium.make("swarm_env/HVUDefense-v0")`` (importing ``swarm_env`` registers it)
+Action space           Box(-1, 1, (M * 3,), float32): defender k's normalised acceleration is
+                       ``action[3k : 3k + 3]``, times u_max; out-of-bound values are clipped
+Observation space      Box, (2 + 8 * (N + M),) float32: the global state of
+                       :func:`swarm_env.observations.global_state`
+Reward                 the team reward of :mod:`swarm_env.hvu_defense_v0` (Python float)
+=====================  =================================================================
+
+Same keyword arguments as :func:`swarm_env.hvu_defense_v0.parallel_env`. ``terminated`` follows
+the whole-engagement rules (P0: HVU or every attacker destroyed; P3: every attacker dropped);
+``truncated`` is t_f (or ``max_cycles`` decisions). Actions of destroyed or dropped defenders
+are ignored. ``info`` carries ``hvu_q`` and the survivors.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from .episode import EngagementCore, make_config, survivors
+from .observations import global_state
+
+__all__ = ["HVUDefenseGymEnv"]
+
+
+class HVUDefenseGymEnv(gym.Env):
+    """One centralised agent controlling every defender (see the module docstring)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 2}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.config = make_config(**kwargs)
+        self.scenario = self.config.scenario
+        self.render_mode = render_mode
+        m = self.scenario.n_defenders
+        self.observation_space = self.config.obs.state_space()
+        self.action_space = spaces.Box(-1.0, 1.0, (m * 3,), dtype=np.float32)
+        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / (self.config.action_repeat * self.scenario.dt)))}
+        self._core = EngagementCore(self.config, batch_size=1)
+        self._over = False
+        self._renderer = None
+        self._window = None
+
+    def _obs(self) -> np.ndarray:
+        return global_state(self._core.state, self.config.obs)[0].to(torch.float32).cpu().numpy().copy()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """``seed`` reseeds the engagement (layout, P0 draws); ``options`` is not used."""
+        super().reset(seed=seed)
+        del options
+        self._core.reset(None if seed is None else [int(seed)])
+        self._over = False
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), survivors(self._core.state)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if not self._core.started:
+            raise RuntimeError("step() before reset(): call reset() first")
+        if self._over:
+            raise RuntimeError("step() after the episode ended: call reset() to start a new one")
+        m = self.scenario.n_defenders
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"action is not numeric: {action!r}") from exc
+        if a.shape != (m * 3,):
+            raise ValueError(f"action: expected shape ({m * 3},) (M * 3), got {a.shape}")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0]) // 3
+            raise ValueError(f"action contains NaN or infinite values (defender_{k})")
+        res = self._core.decide(torch.from_numpy(a.reshape(1, m, 3)))
+        terminated, truncated = bool(res.terminated[0]), bool(res.truncated[0])
+        self._over = terminated or truncated
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), float(res.reward[0]), terminated, truncated, survivors(self._core.state)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if not self._core.started:
+            raise RuntimeError("render() before reset(): call reset() first")
+        from .render import HumanWindow, Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.scenario)
+        frame = self._renderer(self._core.state)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._window is None:
+            self._window = HumanWindow("swarm_env/HVUDefense-v0")
+        self._window.show(frame)
+        return None
+
+    def close(self) -> None:
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+
+    @property
+    def simulator(self):
+        return self._core.sim

@@ -1,0 +1,312 @@
+"""HVU defense: M defenders protect a high-value unit against a swarm of N attackers.
+
+=====================  =================================================================
+Import                 ``from swarm_env import hvu_defense_v0``
+Registered id          ``pettingzoo.make("parallel", "swarm_env/HVUDefense-v0")``
+Actions                continuous
+Parallel API           yes (native); AEC view through ``parallel_to_aec``
+Agents                 ``agents = ["defender_0", ..., "defender_{M-1}"]``
+Number of agents       M (``n_defenders``: 5 in small_20v5, 25 in paper_100v25, 50 in paper_50v50)
+Action shape           (3,)
+Action values          Box(-1, 1, (3,), float32), times ``defender_max_accel`` (u_max)
+Observation shape      (9 + 8 * (k_attackers + k_defenders),) = (105,) by default
+Observation values     Box: positions and velocities in [-obs_clip, obs_clip], Q and flags in [0, 1]
+State shape            (2 + 8 * (N + M),)
+Decision step          ``action_repeat`` physics steps (default 10 = 0.5 s); 120 decisions to t_f = 60 s
+=====================  =================================================================
+
+Description
+-----------
+The engagement model of MODEL.md (batched simulator :class:`swarm_env.Simulator` with B = 1):
+a swarm of attackers, driven by cohesion, repulsion from the defenders and a pull towards the
+HVU, fires at the HVU and the defenders; the defenders (3-D double integrators, the learning
+agents) fire at the attackers. Survival probabilities Q fall through attrition. Four modes:
+P1 (decoupled), P2 (weighted forces), P3 (threshold 0.5) and P0 (stochastic removal, Monte
+Carlo; the Q are alive flags).
+
+Observation
+-----------
+Per defender, a float32 vector (:mod:`swarm_env.observations`), scaled to order one
+(positions by ``pos_scale = max(attacker_distance, defender_radius, 1)``, velocities by the
+attackers' terminal speed ``max(k_leader / damping, 1)``, both clipped to ``[-obs_clip, obs_clip]``):
+
+======================  ==================  ==============================================
+index                   name                content
+======================  ==================  ==============================================
+0:3                     own_pos             own position - HVU position
+3:6                     own_vel             own velocity
+6                       own_q               own Q (P0: alive flag)
+7                       hvu_q               HVU Q_0
+8                       time_left           (t_f - t) / t_f
+9 : 9 + 8 k_a           attackers           k_a nearest living attackers, nearest first:
+                                            relative position (3), relative velocity (3),
+                                            Q, presence flag; zero padded (presence 0)
+9 + 8 k_a : end         defenders           k_d nearest other living defenders, same layout
+======================  ==================  ==============================================
+
+``state()`` returns the global state: HVU Q, time left, then every attacker and defender as
+(position - HVU, velocity, Q, alive flag), scaled the same way.
+
+Action
+------
+Box(-1, 1, (3,)): the defender's acceleration divided by u_max, held for ``action_repeat``
+physics steps. Out-of-bound values are clipped to [-1, 1] (not an error); NaN or infinite values,
+a wrong shape, missing or unknown agents raise ``ValueError`` naming the agent, and leave the
+simulator untouched. Actions of destroyed (P0) or dropped (P3) defenders are not accepted: they
+have left ``agents``.
+
+Rewards
+-------
+One team reward, the same for every agent: ``r = Q_0(after) - Q_0(before)`` per decision, so the
+undiscounted episode sum is ``-(1 - Q_0(t_f))`` (minus the probability that the HVU is
+destroyed; in P0 -1 when it is destroyed, else 0). Optional shaping:
+``+ shaping_attackers * (decrease of sum of attacker Q) - shaping_defenders * (decrease of sum of
+defender Q)`` (default weights 0).
+
+Starting State
+--------------
+The seeded layout of the scenario: attackers at rest in a cube of side ``attacker_spread``
+centred ``attacker_distance`` from the HVU along ``attacker_direction``; defenders at rest on a
+sphere cap of radius ``defender_radius`` facing the swarm. All Q = 1. ``reset(seed=s)`` gives the
+same layout and P0 draws as engagement ``i`` of a VecEnv seeded ``s - i``.
+
+Episode End
+-----------
+* P0: a destroyed defender is terminated and leaves ``agents``; the HVU destroyed, or every
+  attacker destroyed, terminates all.
+* P3: a defender whose Q drops below the threshold terminates; every attacker dropped
+  terminates all.
+* P1, P2: agents never leave.
+* Truncation of all remaining agents at t_f (and after ``max_cycles`` decisions, if given).
+  When t_f is not a multiple of the decision, the last decision takes only the remaining steps.
+
+``infos[agent]`` carries ``hvu_q``, ``hvu_alive``, ``attackers_alive``, ``defenders_alive``,
+``attackers_q_sum``, ``defenders_q_sum`` and ``t``.
+
+Arguments
+---------
+``parallel_env(scenario="small_20v5", mode=None, render_mode=None, action_repeat=None,
+k_attackers=8, k_defenders=4, shaping_attackers=0.0, shaping_defenders=0.0, max_cycles=None,
+obs_clip=10.0, device="cpu", dtype=torch.float32, **overrides)``
+
+* ``scenario``: name (``small_20v5``, ``paper_100v25``, ``paper_50v50``), YAML path, mapping or Scenario.
+* ``mode``: "P0" ... "P3" (default the scenario's).
+* ``render_mode``: None, "rgb_array" (``render()`` returns an (H, W, 3) uint8 frame) or "human".
+* ``action_repeat``: physics steps per decision (default ``round(0.5 / dt)``).
+* ``k_attackers``, ``k_defenders``: observation sizes.
+* ``shaping_attackers``, ``shaping_defenders``: reward weights.
+* ``max_cycles``: truncate after this many decisions.
+* ``**overrides``: any Scenario field (``t_final=5``, ``n_attackers=10``, ...); an unknown keyword
+  raises ``TypeError`` naming it.
+
+Version History
+---------------
+* v0: initial release.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils import BaseWrapper, parallel_to_aec, wrappers
+
+from .episode import EngagementCore, make_config, survivors
+from .observations import defender_observations, global_state
+
+__all__ = ["CheckActionWrapper", "check_agent_action", "env", "parallel_env", "raw_env"]
+
+
+def check_agent_action(agent: str, action: Any) -> np.ndarray:
+    """One agent's action as a float64 (3,) array; ValueError naming the agent if unusable."""
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"action of {agent!r} is not numeric: {action!r}") from exc
+    if a.shape != (3,):
+        raise ValueError(f"action of {agent!r}: expected shape (3,), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action of {agent!r} contains NaN or infinite values: {a.tolist()}")
+    return a
+
+
+class raw_env(ParallelEnv):
+    """The native parallel environment (see the module docstring for the full description)."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "name": "hvu_defense_v0", "is_parallelizable": True,
+                "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.config = make_config(**kwargs)
+        self.scenario = self.config.scenario
+        self.render_mode = render_mode
+        self.possible_agents = [f"defender_{k}" for k in range(self.scenario.n_defenders)]
+        self.agents: list[str] = []
+        self._index = {a: k for k, a in enumerate(self.possible_agents)}
+        spec = self.config.obs
+        obs_space = spec.observation_space()
+        act_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
+        # one cached object per agent (the API test checks identity)
+        self.observation_spaces = {a: obs_space if k == 0 else spec.observation_space() for k, a in enumerate(self.possible_agents)}
+        self.action_spaces = {a: spaces.Box(-1.0, 1.0, (3,), dtype=np.float32) if k else act_space
+                              for k, a in enumerate(self.possible_agents)}
+        self.state_space = spec.state_space()
+        self.max_cycles = self.config.max_cycles
+        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / (self.config.action_repeat * self.scenario.dt)))}
+        self._core = EngagementCore(self.config, batch_size=1)
+        self._renderer = None
+        self._window = None
+        self._episode_over = False
+
+    # -- spaces -------------------------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self.action_spaces[agent]
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _observations(self, agents: list[str]) -> dict[str, np.ndarray]:
+        obs = defender_observations(self._core.state, self.config.obs)[0].to(torch.float32).cpu().numpy()
+        return {a: obs[self._index[a]].copy() for a in agents}
+
+    def _infos(self, agents: list[str]) -> dict[str, dict]:
+        info = survivors(self._core.state)
+        return {a: dict(info) for a in agents}
+
+    # -- API ----------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Start an episode; ``seed`` reseeds (layout and P0 draws), None continues the stream.
+
+        ``options`` is accepted for API compatibility and not used.
+        """
+        del options
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise TypeError(f"seed must be an int or None, got {seed!r}")
+        self._core.reset(None if seed is None else [int(seed)])
+        self.agents = self.possible_agents[:]
+        self._episode_over = False
+        obs, infos = self._observations(self.agents), self._infos(self.agents)
+        if self.render_mode == "human":
+            self.render()
+        return obs, infos
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self._core.started:
+            raise RuntimeError("step() before reset(): call reset() first")
+        if self._episode_over or not self.agents:
+            raise RuntimeError("step() after the episode ended: call reset() to start a new one")
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict from agent name to action, got {type(actions).__name__}")
+        live = set(self.agents)
+        missing = [a for a in self.agents if a not in actions]
+        unknown = [a for a in actions if a not in live]
+        if missing or unknown:
+            parts = []
+            if missing:
+                parts.append(f"missing actions for {missing}")
+            if unknown:
+                gone = [a for a in unknown if a in self._index]
+                other = [a for a in unknown if a not in self._index]
+                if other:
+                    parts.append(f"unknown agents {other}")
+                if gone:
+                    parts.append(f"agents no longer active {gone}")
+            raise ValueError("; ".join(parts) + f" (active agents: {self.agents})")
+        u = np.zeros((1, len(self.possible_agents), 3), dtype=np.float64)
+        for a in self.agents:
+            u[0, self._index[a]] = check_agent_action(a, actions[a])
+        if self.max_cycles != self._core.config.max_cycles:  # set as an attribute (parallel_api_test does)
+            self._core.config = replace(self._core.config, max_cycles=self.max_cycles)
+        res = self._core.decide(torch.from_numpy(u))
+        acting = self.agents
+        obs = self._observations(acting)
+        reward = float(res.reward[0])
+        rewards = dict.fromkeys(acting, reward)
+        term_all, trunc_all = bool(res.terminated[0]), bool(res.truncated[0])
+        died = res.died[0]
+        terminations = {a: term_all or bool(died[self._index[a]]) for a in acting}
+        truncations = {a: trunc_all and not terminations[a] for a in acting}
+        infos = self._infos(acting)
+        self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
+        if not self.agents:
+            self._episode_over = True
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        """The global state (see the module docstring), float32."""
+        if not self._core.started:
+            raise RuntimeError("state() before reset(): call reset() first")
+        return global_state(self._core.state, self.config.obs)[0].to(torch.float32).cpu().numpy().copy()
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            warnings.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'", stacklevel=2)
+            return None
+        if not self._core.started:
+            raise RuntimeError("render() before reset(): call reset() first")
+        from .render import HumanWindow, Renderer
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.scenario)
+        frame = self._renderer(self._core.state)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._window is None:
+            self._window = HumanWindow("swarm_env/HVUDefense-v0")
+        self._window.show(frame)
+        return None
+
+    def close(self) -> None:
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+
+    @property
+    def simulator(self):
+        """The underlying :class:`swarm_env.Simulator` (batch size 1)."""
+        return self._core.sim
+
+    def __str__(self) -> str:
+        return "hvu_defense_v0"
+
+
+def parallel_env(**kwargs: Any) -> raw_env:
+    """The native ParallelEnv (keyword arguments: see the module docstring)."""
+    return raw_env(**kwargs)
+
+
+class CheckActionWrapper(BaseWrapper):
+    """AEC wrapper: a NaN, infinite or wrongly shaped action raises ``ValueError`` naming the agent.
+
+    (PettingZoo's ``ClipOutOfBoundsWrapper`` raises a bare ``Exception`` or ``AssertionError``
+    there; this check runs first.)
+    """
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if action is not None or not (self.terminations.get(agent) or self.truncations.get(agent)):
+            action = check_agent_action(agent, action).astype(np.float32)
+        super().step(action)
+
+
+def env(**kwargs: Any):
+    """The AEC view: ``parallel_to_aec`` of the ParallelEnv, with the usual wrappers.
+
+    ``CheckActionWrapper`` rejects NaN / infinite / misshapen actions with ``ValueError``,
+    ``ClipOutOfBoundsWrapper`` clips out-of-bound actions (with a warning) and
+    ``OrderEnforcingWrapper`` raises on use before ``reset``.
+    """
+    aec = parallel_to_aec(raw_env(**kwargs))
+    aec = wrappers.ClipOutOfBoundsWrapper(aec)
+    aec = CheckActionWrapper(aec)
+    return wrappers.OrderEnforcingWrapper(aec)
