@@ -1,0 +1,148 @@
+"""Simulator throughput: engagement-steps/s and agent-steps/s, forward and forward + backward.
+
+Run:  python benchmarks/bench_sim.py [--scenario paper_100v25] [--batches 1 64 1024] [--out FILE]
+      (or ``swarm bench sim``)
+
+For each mode and batch size B it times a forward rollout under ``torch.no_grad`` (best of
+``--repeats``), and for P2 the forward + backward pass of the gradient of -log Q_0 with respect
+to a prescribed defender trajectory. In the same process it times the plain per-engagement NumPy
+implementation (:mod:`swarm_env.reference`, one force evaluation per step, vectorised over
+agents) so that speed is also reported as a ratio, which is robust to the machine's noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from swarm_env import MODES, Simulator, load_scenario
+from swarm_env.reference import RefState, reference_step
+
+
+def _best(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def _steps_for(b: int) -> int:
+    return max(5, min(200, 12800 // b))
+
+
+def bench_forward(sc, mode: str, b: int, repeats: int, dtype) -> float:
+    sim = Simulator(sc, b, seed=0, mode=mode, dtype=dtype)
+    sim.reset()
+    sim.rollout(n_steps=400)  # into the engagement: the swarm meets the defenders
+    steps = _steps_for(b)
+    start = sim.state
+
+    def run():
+        sim._state = start  # noqa: SLF001 (re-run the same window)
+        sim._eval = sim._evaluate(start)  # noqa: SLF001
+        with torch.no_grad():
+            sim.rollout(n_steps=steps)
+
+    return _best(run, repeats) / steps
+
+
+def bench_backward(sc, b: int, repeats: int, dtype, steps: int) -> tuple[float, float]:
+    """(seconds per step forward with graph, seconds per step forward + backward) in P2."""
+    sim = Simulator(sc, b, seed=0, mode="P2", dtype=dtype)
+    sim.reset()
+    with torch.no_grad():
+        sim.rollout(n_steps=400)
+    start = sim.state
+    traj0 = start.defender_pos[None].expand(steps + 1, -1, -1, -1).clone()
+
+    def fwd(backward: bool):
+        sim._state = start  # noqa: SLF001
+        sim._eval = sim._evaluate(start)  # noqa: SLF001
+        traj = traj0.clone().requires_grad_(True)
+        h = sim.rollout(defender_pos=traj, n_steps=steps)
+        loss = -h.hvu_log_q[-1].sum() + h.attacker_q[-1].sum()
+        if backward:
+            loss.backward()
+
+    return _best(lambda: fwd(False), repeats) / steps, _best(lambda: fwd(True), repeats) / steps
+
+
+def bench_numpy(sc, repeats: int) -> float:
+    """Seconds per step of one engagement in the NumPy reference."""
+    sim = Simulator(sc, 1, seed=0, dtype=torch.float64, mode="P2")
+    s = sim.reset()
+    sim.rollout(n_steps=400)
+    s = sim.state
+    g = lambda t: t[0].numpy().astype(float)  # noqa: E731
+    st = RefState(g(s.attacker_pos), g(s.attacker_vel), g(s.attacker_q), g(s.attacker_alive).astype(bool),
+                  g(s.defender_pos), g(s.defender_vel), g(s.defender_q), g(s.defender_alive).astype(bool),
+                  g(s.hvu_pos), float(s.hvu_q[0]), True)
+    sc2 = sc.replace(mode="P2")
+    u = np.zeros((sc.n_defenders, 3))
+    st = reference_step(sc2, st, u)  # caches F
+    steps = 30
+
+    def run():
+        x = st
+        for _ in range(steps):
+            x = reference_step(sc2, x, u)
+
+    return _best(run, repeats) / steps
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="paper_100v25")
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--backward-steps", type=int, default=20)
+    ap.add_argument("--out", default="benchmarks/results/bench_sim.json")
+    args = ap.parse_args(argv)
+    sc = load_scenario(args.scenario)
+    dtype = getattr(torch, args.dtype)
+    agents = sc.n_attackers + sc.n_defenders
+    print(f"{sc.name}: N={sc.n_attackers}, M={sc.n_defenders}, {args.dtype}, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
+    np_step = bench_numpy(sc, args.repeats)
+    print(f"NumPy per-engagement reference: {1 / np_step:,.0f} engagement-steps/s ({agents / np_step:,.0f} agent-steps/s)\n")
+    rows = []
+    hdr = f"{'mode':<5} {'B':>5} {'pass':<8} {'engagement-steps/s':>19} {'agent-steps/s':>15} {'x NumPy':>9}"
+    print(hdr)
+    print("-" * len(hdr))
+    for b in args.batches:
+        for mode in MODES:
+            t = bench_forward(sc, mode, b, args.repeats, dtype)
+            rows.append({"mode": mode, "batch": b, "pass": "forward", "seconds_per_step": t,
+                         "engagement_steps_per_s": b / t, "agent_steps_per_s": b * agents / t,
+                         "speedup_vs_numpy": b * np_step / t})
+            r = rows[-1]
+            print(f"{mode:<5} {b:>5} {'forward':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} {r['speedup_vs_numpy']:>9.1f}")
+        steps = args.backward_steps if b < 1024 else max(5, args.backward_steps // 2)
+        f, fb = bench_backward(sc, b, max(1, args.repeats - 1), dtype, steps)
+        rows.append({"mode": "P2", "batch": b, "pass": "fwd+bwd", "seconds_per_step": fb,
+                     "engagement_steps_per_s": b / fb, "agent_steps_per_s": b * agents / fb,
+                     "speedup_vs_numpy": b * np_step / fb, "backward_over_forward_with_graph": fb / f})
+        r = rows[-1]
+        print(f"{'P2':<5} {b:>5} {'fwd+bwd':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} "
+              f"{r['speedup_vs_numpy']:>9.1f}   (fwd+bwd / fwd = {fb / f:.2f})")
+    result = {"scenario": sc.name, "dtype": args.dtype, "torch": torch.__version__, "threads": torch.get_num_threads(),
+              "numpy_engagement_steps_per_s": 1 / np_step, "rows": rows}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"\nwrote {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
