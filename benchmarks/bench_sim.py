@@ -47,8 +47,7 @@ def bench_forward(sc, mode: str, b: int, repeats: int, dtype) -> float:
     start = sim.state
 
     def run():
-        sim._state = start  # noqa: SLF001 (re-run the same window)
-        sim._eval = sim._evaluate(start)  # noqa: SLF001
+        sim.set_state(start)  # re-run the same window
         with torch.no_grad():
             sim.rollout(n_steps=steps)
 
@@ -65,8 +64,7 @@ def bench_backward(sc, b: int, repeats: int, dtype, steps: int) -> tuple[float, 
     traj0 = start.defender_pos[None].expand(steps + 1, -1, -1, -1).clone()
 
     def fwd(backward: bool):
-        sim._state = start  # noqa: SLF001
-        sim._eval = sim._evaluate(start)  # noqa: SLF001
+        sim.set_state(start)
         traj = traj0.clone().requires_grad_(True)
         h = sim.rollout(defender_pos=traj, n_steps=steps)
         loss = -h.hvu_log_q[-1].sum() + h.attacker_q[-1].sum()

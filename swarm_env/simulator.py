@@ -183,6 +183,19 @@ class Simulator:
             raise RuntimeError("Simulator.state before reset(): call reset() first")
         return self._state
 
+    def set_state(self, state: SimState) -> None:
+        """Continue from ``state`` (e.g. one saved earlier): branch Monte Carlo runs, re-run a window.
+
+        The cached pairwise evaluation is recomputed from it; the batch size must match.
+        """
+        if state.attacker_pos.shape != (self.batch_size, self.n_attackers, 3):
+            raise ValueError(
+                f"state: attacker_pos has shape {tuple(state.attacker_pos.shape)}, expected "
+                f"({self.batch_size}, {self.n_attackers}, 3)"
+            )
+        self._state = state
+        self._eval = self._evaluate(state)
+
     @property
     def done(self) -> torch.Tensor:
         """(B,) bool: the engagement has reached t_final."""
