@@ -103,7 +103,7 @@ def test_other_consistency_errors():
         load_scenario("small_20v5", hvu_pos=[0, 1])
     with pytest.raises(ScenarioError, match="attacker_direction"):
         load_scenario("small_20v5", attacker_direction=[0, 0, 0])
-    with pytest.raises(ScenarioError, match="not valid YAML|expected a mapping"):
+    with pytest.raises(ScenarioError, match=r"not valid YAML|expected a mapping"):
         Scenario.from_yaml(__file__)  # a Python file is not a mapping of fields
 
 
