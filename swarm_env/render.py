@@ -97,17 +97,17 @@ class Renderer:
             x0 = p * self.panel
             draw.rectangle([x0, _HEADER, x0 + self.panel - 1, _HEADER + self.panel - 1], outline=(180, 180, 180))
             draw.text((x0 + 4, _HEADER + 2), label, fill=(110, 110, 110), font=self.font)
+            # HVU: gold star under the agents, ring (darkening with Q_0) over them
+            hx, hy = self._to_px(hp, dims, x0)[0]
+            star = [(hx + (7 if k % 2 == 0 else 3) * np.sin(k * np.pi / 5), hy - (7 if k % 2 == 0 else 3) * np.cos(k * np.pi / 5))
+                    for k in range(10)]
+            draw.polygon(star, fill=(255, 200, 0), outline=(60, 60, 60))
             # defenders (drawn under attackers), then attackers
             for xy, col, rad in ((self._to_px(dp, dims, x0), d_col, 4), (self._to_px(ap, dims, x0), a_col, 2)):
                 for (x, y), c in zip(xy, col):
                     draw.ellipse([x - rad, y - rad, x + rad, y + rad], fill=tuple(int(v) for v in c))
-            # HVU on top: ring darkening with Q_0 and a gold star
-            hx, hy = self._to_px(hp, dims, x0)[0]
-            r = 9
-            draw.ellipse([hx - r, hy - r, hx + r, hy + r], outline=h_col, width=3)
-            star = [(hx + (6 if k % 2 == 0 else 2.5) * np.sin(k * np.pi / 5), hy - (6 if k % 2 == 0 else 2.5) * np.cos(k * np.pi / 5))
-                    for k in range(10)]
-            draw.polygon(star, fill=(255, 200, 0), outline=(60, 60, 60))
+            r = 10
+            draw.ellipse([hx - r, hy - r, hx + r, hy + r], outline=h_col, width=2)
         t = float(state.t[index])
         n_a = int(state.attacker_alive[index].sum())
         n_d = int(state.defender_alive[index].sum())

@@ -110,14 +110,18 @@ class HVUDefenseVecEnv(VecEnv):
         return self._seeds
 
     # -- observations -------------------------------------------------------------------------
-    def _obs(self) -> np.ndarray:
-        st = self._core.state
+    def _raw_obs(self, st) -> torch.Tensor:
         if self.layout == "centralised":
-            return global_state(st, self.config.obs).to(torch.float32).cpu().numpy()
-        obs = defender_observations(st, self.config.obs)
-        alive = self._core.active(st)
-        obs = obs * alive[..., None].to(obs.dtype)  # absorbing "dead" observation: zeros
-        return obs.to(torch.float32).cpu().numpy().reshape(self.num_envs, -1)
+            return global_state(st, self.config.obs).to(torch.float32)
+        return defender_observations(st, self.config.obs).to(torch.float32).reshape(self.num_envs, -1)
+
+    def _obs(self, raw: torch.Tensor | None = None) -> np.ndarray:
+        st = self._core.state
+        if raw is None:
+            raw = self._raw_obs(st)
+        if self.layout == "shared":  # absorbing "dead" observation: zeros
+            raw = raw * self._core.active(st).reshape(-1, 1).to(raw.dtype)
+        return raw.cpu().numpy().copy()
 
     # -- VecEnv API ---------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
@@ -161,16 +165,15 @@ class HVUDefenseVecEnv(VecEnv):
         self._actions = None
         res = self._core.decide(a)
         ended = res.ended
-        spec = self.config.obs
-        b, m = self.n_engagements, self.n_defenders
+        m = self.n_defenders
+        final_t = self._raw_obs(res.after)
+        final = final_t.cpu().numpy()
         if self.layout == "shared":
-            final = defender_observations(res.after, spec).to(torch.float32).cpu().numpy().reshape(b * m, -1)
             acting = res.active_before
             rewards = (res.reward[:, None] * acting).to(torch.float32).reshape(-1).numpy()
             done_t = acting & (res.died | ended[:, None])
             trunc_t = done_t & res.truncated[:, None] & ~res.died
         else:
-            final = global_state(res.after, spec).to(torch.float32).cpu().numpy()
             rewards = res.reward.to(torch.float32).numpy()
             done_t, trunc_t = ended, res.truncated
         dones = done_t.reshape(-1).numpy().copy()
@@ -194,7 +197,8 @@ class HVUDefenseVecEnv(VecEnv):
                 }
         if bool(ended.any()):
             self._core.reset(env_ids=ended.nonzero().flatten())
-        return self._obs(), rewards, dones, infos
+            return self._obs(), rewards, dones, infos
+        return self._obs(final_t), rewards, dones, infos
 
     def close(self) -> None:
         pass
