@@ -41,13 +41,16 @@ class RandomController:
 def resolve_controller(name: str, seed: int = 0) -> Any:
     """A controller by name: ``agents.resolve_controller`` when the project has it, else built-ins."""
     import agents
-
-    resolver = getattr(agents, "resolve_controller", None)
-    if resolver is not None:
-        return resolver(name)
     from agents.base import StationaryController
 
     builtin = {"stationary": StationaryController, "random": lambda: RandomController(seed)}
+    resolver = getattr(agents, "resolve_controller", None)
+    if resolver is not None:
+        try:
+            return resolver(name)
+        except (LookupError, ValueError) as exc:
+            if name not in builtin:
+                raise ValueError(f"unknown controller {name!r}: {exc}") from None
     if name not in builtin:
         raise ValueError(f"unknown controller {name!r}: choose one of {sorted(builtin)}")
     return builtin[name]()
