@@ -427,7 +427,7 @@ class Simulator:
         if masked:
             w_next = torch.where(def_alive[..., None], w_next, 0.0)
         nxt = SimState(
-            t=st.t + dt,
+            t=(st.step + 1).to(st.t.dtype) * dt,  # from the step count: no float drift
             step=st.step + 1,
             attacker_pos=x_next,
             attacker_vel=v_half,  # completed below
