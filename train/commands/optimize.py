@@ -1,0 +1,146 @@
+"""``swarm optimize``: open-loop Bernstein optimisation of the defenders' trajectories.
+
+Writes into ``--out``: ``trajectory.npz`` (control points, for ``swarm evaluate --controller``),
+``results.json`` (objective, 1 - Q_0(t_f), per-start results, history, timings),
+``trajectories.png`` (stationary against optimised, top view), ``survival.png`` (both in the
+optimisation mode), ``objective.png`` (objective against iteration), ``checkpoint.pt``
+(``--resume`` continues from it), plus the run folder files of :func:`train.runs.make_run_dir`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from swarm_env import load_scenario
+
+NAME = "optimize"
+HELP = "optimise open-loop Bernstein defender trajectories (P1/P2/P3, autograd through the simulator)"
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, Any]:
+    """``["t_final=10", "n_attackers=8"]`` -> scenario field overrides (YAML-typed values)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="paper_100v25", help="scenario name or YAML path")
+    p.add_argument("--mode", default="P2", choices=["P1", "P2", "P3"], help="model optimised")
+    p.add_argument("--order", type=int, default=15, help="Bernstein order n")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--layout-seed", type=int, default=0, help="seed of the one initial layout optimised for")
+    p.add_argument("--iters", type=int, default=100, help="Adam iterations from the heuristic start")
+    p.add_argument("--stationary-iters", type=int, default=10, help="Adam iterations from the stationary start")
+    p.add_argument("--starts", default="heuristic,stationary", help="comma-separated starts, in order")
+    p.add_argument("--lr", type=float, default=0.3, help="initial step (position units)")
+    p.add_argument("--lr-final", type=float, default=0.03, help="final step (cosine decay)")
+    p.add_argument("--w-attackers", type=float, default=0.0, help="weight of the attackers' summed survival")
+    p.add_argument("--w-defenders", type=float, default=0.0, help="weight of the defenders lost")
+    p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    p.add_argument("--time-limit", type=float, default=None, help="seconds; stop iterating after this")
+    p.add_argument("--checkpoint-every", type=int, default=5)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="scenario override (repeatable)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def write_figures(res, out: Path, title: str = "") -> dict[str, str]:
+    """trajectories.png, survival.png and objective.png of an :class:`OptimizeResult`."""
+    import matplotlib.pyplot as plt
+
+    from swarm_env.plots import plot_survival, plot_trajectories
+    from swarm_env.stats import survival_curves
+
+    obj = res.objective
+    h_opt = obj.rollout(res.x)
+    h_sta = obj.rollout(obj.stationary_free())
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    for ax, h, name in ((axes[0], h_sta, "stationary"), (axes[1], h_opt, "optimised")):
+        q0 = float(h.hvu_q[-1, 0])
+        plot_trajectories(h.attacker_pos[:, 0].double().numpy(), h.defender_pos[:, 0].double().numpy(),
+                          h.attacker_q[:, 0].double().numpy(), h.defender_q[:, 0].double().numpy(),
+                          h.final.hvu_pos[0].double().numpy(), ax=ax,
+                          title=f"{name} ({obj.mode}): 1 - Q0(tf) = {1 - q0:.3g}")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out / "trajectories.png", dpi=110)
+    plt.close(fig)
+    plot_survival({f"stationary ({obj.mode})": survival_curves(h_sta), f"optimised ({obj.mode})": survival_curves(h_opt)},
+                  out / "survival.png", title=title or f"{obj.scenario.name}: survival in {obj.mode}")
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    starts = sorted({h["start"] for h in res.history})
+    for s in starts:
+        hs = [h for h in res.history if h["start"] == s]
+        ax.plot([h["it"] for h in hs], [max(h["objective"], 1e-300) for h in hs], label=s)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("objective J (hazard -log Q0 + weights)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "objective.png", dpi=110)
+    plt.close(fig)
+    return {"trajectories": "trajectories.png", "survival": "survival.png", "objective": "objective.png"}
+
+
+def results_dict(res) -> dict[str, Any]:
+    tr = res.trajectory
+    return dict(
+        scenario=res.objective.scenario.name, mode=res.objective.mode, order=tr.order,
+        layout_seed=res.objective.layout_seed,
+        objective=res.info["objective"], hazard=res.info["hazard"], one_minus_q0=res.info["one_minus_q0"],
+        attackers_destroyed=res.info["attackers_destroyed"], defenders_lost=res.info["defenders_lost"],
+        max_abs_accel_control_point=tr.max_abs_accel_cp(), u_max=res.objective.scenario.defender_max_accel,
+        wall_s=res.wall_s, n_rollouts=res.objective.n_evals, starts=res.starts, history=res.history,
+    )
+
+
+def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
+    """Shared by ``optimize`` and ``reproduce``: run, write the folder, return the result."""
+    from agents.optimizer import OptimizeConfig, optimize_trajectories
+    from train.runs import make_run_dir, write_json
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    overrides = parse_overrides(args.set)
+    sc = load_scenario(args.scenario, **overrides)  # validate early
+    cfg = OptimizeConfig(scenario=args.scenario, mode=args.mode, order=args.order, layout_seed=args.layout_seed,
+                         iters=args.iters, stationary_iters=args.stationary_iters,
+                         starts=tuple(s.strip() for s in args.starts.split(",") if s.strip()), lr=args.lr,
+                         lr_final=args.lr_final, w_attackers=args.w_attackers, w_defenders=args.w_defenders,
+                         dtype=args.dtype, checkpoint_every=args.checkpoint_every, time_limit=args.time_limit,
+                         overrides=overrides)
+    out = Path(args.out)
+    config = {"optimize": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+              "scenario": sc.to_dict()}
+    make_run_dir(out, config, argv if argv is not None else sys.argv, seed=args.layout_seed)
+    res = optimize_trajectories(cfg, checkpoint=out / "checkpoint.pt", resume=args.resume,
+                                progress=not args.no_progress, log=lambda s: print(s, file=sys.stderr))
+    res.trajectory.save(out / "trajectory.npz")
+    figs = write_figures(res, out, title=f"{sc.name}: optimised in {args.mode} (order {args.order})")
+    results = results_dict(res)
+    results["figures"] = figs
+    write_json(out / "results.json", results)
+    return res, results
+
+
+def run(args: argparse.Namespace) -> int:
+    _res, results = run_optimisation(args)
+    print(f"{results['scenario']} {results['mode']}: 1 - Q0(tf) = {results['one_minus_q0']:.4g} "
+          f"(hazard {results['hazard']:.4g}), max |u| control point {results['max_abs_accel_control_point']:.3g} "
+          f"<= {results['u_max']:g}, {results['wall_s']:.0f} s -> {Path(args.out) / 'trajectory.npz'}")
+    return 0

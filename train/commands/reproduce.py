@@ -1,0 +1,217 @@
+"""``swarm reproduce``: the paper's two findings, written as figures and a markdown report.
+
+(a) ``paper_100v25``: stationary against optimised defenders (optimised in ``--mode-a``, default
+    P2), both evaluated by P0 Monte Carlo (``--runs`` realisations from one layout, same draws).
+(b) ``paper_50v50``: the trajectories from the P2 optimisation fed to P0, P1, P2 and P3; the mean
+    survival of attackers, defenders and the HVU against time per model, and each model's error
+    against P0.
+
+``--quick`` runs a smoke-sized version (small_20v5, short horizon, few iterations) for tests.
+Every number in the report is computed by this command; the verdicts are stated from them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+NAME = "reproduce"
+HELP = "reproduce the paper's findings (a) optimised vs stationary, (b) P1/P2/P3 against P0; writes docs/"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="docs", help="folder for the report and figures (default docs/)")
+    p.add_argument("--quick", action="store_true", help="smoke-sized run (small scenario, few iterations)")
+    p.add_argument("--runs", type=int, default=200, help="P0 realisations")
+    p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
+    p.add_argument("--layout-seed", type=int, default=0)
+    p.add_argument("--order", type=int, default=15)
+    p.add_argument("--iters", type=int, default=100, help="Adam iterations from the heuristic start")
+    p.add_argument("--stationary-iters", type=int, default=10)
+    p.add_argument("--mode-a", default="P2", choices=["P1", "P2", "P3"], help="model optimised for finding (a)")
+    p.add_argument("--time-limit", type=float, default=540.0, help="seconds per optimisation")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _opt_args(args, scenario: str, mode: str, out: Path, overrides: list[str]) -> argparse.Namespace:
+    return argparse.Namespace(
+        scenario=scenario, mode=mode, order=args.order, out=str(out), layout_seed=args.layout_seed,
+        iters=args.iters, stationary_iters=args.stationary_iters, starts="heuristic,stationary", lr=0.3,
+        lr_final=0.03, w_attackers=0.0, w_defenders=0.0, dtype="float32", time_limit=args.time_limit,
+        checkpoint_every=5, resume=False, set=overrides, threads=None, no_progress=args.no_progress)
+
+
+def _fmt_iv(iv: dict[str, float], digits: int = 3) -> str:
+    return f"{iv['mean']:.{digits}f} [{iv['lo']:.{digits}f}, {iv['hi']:.{digits}f}]"
+
+
+def _traj_figure(panels: list[tuple[str, dict[str, np.ndarray]]], path: Path, title: str) -> None:
+    import matplotlib.pyplot as plt
+
+    from swarm_env.plots import plot_trajectories
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 6))
+    for ax, (name, p) in zip(np.atleast_1d(axes), panels):
+        plot_trajectories(p["attacker_pos"], p["defender_pos"], p["attacker_q"], p["defender_q"], p["hvu_pos"],
+                          ax=ax, title=name)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def finding_a(args, out: Path, scenario: str, overrides: list[str]) -> dict[str, Any]:
+    from agents.base import StationaryController
+    from agents.trajectory import TrajectoryController
+    from swarm_env import load_scenario
+    from swarm_env.plots import plot_survival
+    from train.commands.optimize import parse_overrides, run_optimisation
+    from train.evaluation import evaluate_controller, summary
+
+    sc = load_scenario(scenario, **parse_overrides(overrides))
+    res, opt = run_optimisation(_opt_args(args, scenario, args.mode_a, out / "runs" / "a_optimize", overrides),
+                                argv=["swarm", "reproduce"])
+    evals = {}
+    for name, ctrl in (("stationary", StationaryController()), ("optimised", TrajectoryController(res.trajectory))):
+        evals[name] = evaluate_controller(ctrl, sc, "P0", args.runs, args.seed, args.layout_seed, record_positions=True)
+        det = {m: evaluate_controller(ctrl, sc, m, 1, args.seed, args.layout_seed, record_positions=(m == args.mode_a))
+               for m in ("P1", "P2", "P3")}
+        evals[name + "_det"] = det
+    _traj_figure([(f"{n}: {args.mode_a}, 1 - Q0(tf) = {evals[n + '_det'][args.mode_a]['hvu_one_minus_q0']:.3g}",
+                   evals[n + "_det"][args.mode_a]["positions"]) for n in ("stationary", "optimised")],
+                 out / "a_trajectories.png", f"{sc.name}: stationary (left) and optimised (right) defenders "
+                 f"({args.mode_a} rollout)")
+    plot_survival({f"{n} (P0, {args.runs} runs)": evals[n]["curves"] for n in ("stationary", "optimised")},
+                  out / "a_survival.png", title=f"{sc.name}: P0 Monte Carlo, layout {args.layout_seed}")
+    s, o = evals["stationary"]["hvu_survival"], evals["optimised"]["hvu_survival"]
+    return dict(
+        scenario=sc.name, optimisation=opt, opt_mode=args.mode_a,
+        p0={n: summary(evals[n], curves=False) for n in ("stationary", "optimised")},
+        deterministic={n: {m: summary(r, curves=False) for m, r in evals[n + "_det"].items()}
+                       for n in ("stationary", "optimised")},
+        separated=bool(o["lo"] > s["hi"]), margin=o["mean"] - s["mean"],
+    )
+
+
+def finding_b(args, out: Path, scenario: str, overrides: list[str]) -> dict[str, Any]:
+    from agents.trajectory import TrajectoryController
+    from swarm_env import load_scenario
+    from swarm_env.plots import plot_survival
+    from train.commands.optimize import parse_overrides, run_optimisation
+    from train.evaluation import evaluate_controller, summary
+
+    sc = load_scenario(scenario, **parse_overrides(overrides))
+    res, opt = run_optimisation(_opt_args(args, scenario, "P2", out / "runs" / "b_optimize", overrides),
+                                argv=["swarm", "reproduce"])
+    ctrl = TrajectoryController(res.trajectory)
+    evals = {m: evaluate_controller(ctrl, sc, m, args.runs if m == "P0" else 1, args.seed, args.layout_seed,
+                                    record_positions=(m in ("P0", "P2"))) for m in ("P0", "P1", "P2", "P3")}
+    plot_survival({(f"P0 ({args.runs} runs)" if m == "P0" else m): r["curves"] for m, r in evals.items()},
+                  out / "b_models.png", title=f"{sc.name}: P2-optimised trajectories in each model")
+    _traj_figure([("P2 rollout", evals["P2"]["positions"]), ("P0 realisation 0", evals["P0"]["positions"])],
+                 out / "b_trajectories.png", f"{sc.name}: the P2-optimised defenders")
+    ref = evals["P0"]["curves"]
+    table = {}
+    for m in ("P1", "P2", "P3"):
+        c = evals[m]["curves"]
+        row = {}
+        for q in ("hvu", "attackers", "defenders"):
+            d = np.asarray(getattr(c, q)) - np.asarray(getattr(ref, q))
+            row[q] = dict(final=float(d[-1]), mean_abs=float(np.mean(np.abs(d))), max_abs=float(np.max(np.abs(d))))
+        row["mean_abs_all"] = float(np.mean([row[q]["mean_abs"] for q in ("hvu", "attackers", "defenders")]))
+        table[m] = row
+    p0h = evals["P0"]["hvu_survival"]
+    p1_over = bool(evals["P1"]["hvu_survival"]["mean"] > p0h["hi"])
+    p23_better = bool(max(table["P2"]["mean_abs_all"], table["P3"]["mean_abs_all"]) < table["P1"]["mean_abs_all"])
+    return dict(scenario=sc.name, optimisation=opt, models={m: summary(r, curves=False) for m, r in evals.items()},
+                error_vs_p0=table, p1_overestimates_hvu=p1_over, p2_p3_track_better=p23_better)
+
+
+def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
+    L: list[str] = []
+    quick = " (quick smoke run: not the paper's scenarios)" if args.quick else ""
+    L += [f"# Reproducing the paper's findings{quick}", "",
+          "Written by `swarm reproduce" + (" --quick" if args.quick else "") + f" --out {args.out}` "
+          f"(total {wall:.0f} s on this machine). P0 results are fractions of {args.runs} Monte Carlo realisations "
+          f"from one initial layout (layout seed {args.layout_seed}, draw seed {args.seed}) with Wilson 95 % "
+          "intervals; the other quantities are means with normal 95 % intervals. Every controller sees the same "
+          "layout and the same random draws (paired comparison).", ""]
+    oa = a["optimisation"]
+    L += [f"## (a) {a['scenario']}: stationary against optimised defenders", "",
+          f"Optimised in {a['opt_mode']} (order {oa['order']}): objective -log Q0(tf) = {oa['hazard']:.4g}, "
+          f"1 - Q0(tf) = {oa['one_minus_q0']:.3g}, max |acceleration control point| = "
+          f"{oa['max_abs_accel_control_point']:.3f} <= u_max = {oa['u_max']:g}, {oa['wall_s']:.0f} s, "
+          f"{oa['n_rollouts']} rollouts.", "",
+          "Starts: " + "; ".join(f"{s['start']} ({s['guess']}): initial 1 - Q0 = {s['initial']['one_minus_q0']:.3g}, "
+                                 f"hazard {s['initial']['hazard']:.3g} -> best hazard {s['best']['hazard']:.3g} "
+                                 f"after {s['iterations']} iterations" for s in oa["starts"]), "",
+          "| P0 | HVU survival at t_f | attackers destroyed | defenders lost |", "|---|---|---|---|"]
+    for n in ("stationary", "optimised"):
+        r = a["p0"][n]
+        L.append(f"| {n} | {_fmt_iv(r['hvu_survival'])} | {_fmt_iv(r['attackers_destroyed'], 1)} of "
+                 f"{r['n_attackers']} | {_fmt_iv(r['defenders_lost'], 1)} of {r['n_defenders']} |")
+    L += ["", "Deterministic models, same trajectories (HVU Q0(tf)):", "", "| | P1 | P2 | P3 |", "|---|---|---|---|"]
+    for n in ("stationary", "optimised"):
+        d = a["deterministic"][n]
+        L.append(f"| {n} | " + " | ".join(f"{d[m]['hvu_survival']['mean']:.3g}" for m in ("P1", "P2", "P3")) + " |")
+    verdict = ("**Reproduced**: the optimised defenders' P0 HVU survival interval lies entirely above the stationary "
+               f"one (margin {a['margin']:.3f})." if a["separated"] else
+               f"**Not reproduced**: the intervals overlap (margin {a['margin']:.3f}).")
+    L += ["", verdict, "", "![trajectories](a_trajectories.png)", "", "![P0 survival](a_survival.png)", ""]
+    ob = b["optimisation"]
+    L += [f"## (b) {b['scenario']}: P2-optimised trajectories in P0, P1, P2 and P3", "",
+          f"P2 optimisation (order {ob['order']}): hazard {ob['hazard']:.4g}, 1 - Q0(tf) = {ob['one_minus_q0']:.3g}, "
+          f"{ob['wall_s']:.0f} s.", "",
+          "| model | HVU survival at t_f | attackers destroyed | defenders lost |", "|---|---|---|---|"]
+    for m, r in b["models"].items():
+        L.append(f"| {m} | {_fmt_iv(r['hvu_survival'])} | {_fmt_iv(r['attackers_destroyed'], 1)} | "
+                 f"{_fmt_iv(r['defenders_lost'], 1)} |")
+    L += ["", "Error of each model's mean survival curve against P0's (model minus P0; 'final' at t_f, "
+          "'mean |.|' averaged over the time grid):", "",
+          "| model | HVU final | HVU mean abs | attackers final | attackers mean abs | defenders final | "
+          "defenders mean abs | mean abs (all three) |", "|---|---|---|---|---|---|---|---|"]
+    for m, row in b["error_vs_p0"].items():
+        L.append(f"| {m} | {row['hvu']['final']:+.3f} | {row['hvu']['mean_abs']:.3f} | {row['attackers']['final']:+.3f} | "
+                 f"{row['attackers']['mean_abs']:.3f} | {row['defenders']['final']:+.3f} | "
+                 f"{row['defenders']['mean_abs']:.3f} | {row['mean_abs_all']:.3f} |")
+    L += ["", f"- Do P2 and P3 track P0 better than P1 (smaller mean abs error over the three curves)? "
+          f"**{'yes' if b['p2_p3_track_better'] else 'no'}**.",
+          f"- Does P1 overestimate the HVU's survival (P1's Q0(tf) above P0's 95 % interval)? "
+          f"**{'yes' if b['p1_overestimates_hvu'] else 'no'}**.",
+          "", "![models](b_models.png)", "", "![trajectories](b_trajectories.png)", ""]
+    return "\n".join(L)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from train.runs import atomic_write_text, make_run_dir, write_json
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    if args.quick:
+        sa = sb = "small_20v5"
+        ov = ["t_final=8"]
+        args.runs = min(args.runs, 16)
+        args.iters, args.stationary_iters = min(args.iters, 2), min(args.stationary_iters, 1)
+    else:
+        sa, sb, ov = "paper_100v25", "paper_50v50", []
+    make_run_dir(out / "runs", {"reproduce": vars(args)}, sys.argv, seed=args.seed)
+    t0 = time.perf_counter()
+    a = finding_a(args, out, sa, ov)
+    b = finding_b(args, out, sb, ov)
+    wall = time.perf_counter() - t0
+    for d in (a, b):
+        d["optimisation"] = {k: v for k, v in d["optimisation"].items() if k != "history"}
+    write_json(out / "reproduce.json", {"a": a, "b": b, "wall_s": wall})
+    atomic_write_text(out / "findings.md", _report(a, b, args, wall))
+    print(f"(a) separated: {a['separated']} (margin {a['margin']:.3f}); (b) P2/P3 better: {b['p2_p3_track_better']}, "
+          f"P1 overestimates: {b['p1_overestimates_hvu']} -> {out / 'findings.md'}")
+    return 0

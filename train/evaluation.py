@@ -1,0 +1,136 @@
+"""Batched Monte Carlo evaluation of any controller (stationary, trajectory, heuristic, learned).
+
+:func:`evaluate_controller` runs every realisation in **one batch** of the simulator. With a
+``layout_seed`` all realisations start from the one layout ``initial_layout(scenario,
+layout_seed)`` (the layout a trajectory was optimised for) and differ only in their P0 draws;
+with ``layout_seed=None`` realisation b gets the seeded layout of engagement b. The P0 draws
+depend only on ``seed`` (counter-based RNG), so two controllers evaluated with the same seeds see
+the same layouts and the same random numbers: comparisons are paired.
+
+In the deterministic modes (P1, P2, P3) one engagement per layout is run (there is no
+randomness) and the "survival" figures are the model's probabilities: HVU survival = Q_0(t_f),
+attackers destroyed = sum_i (1 - Q^A_i(t_f)), defenders lost = sum_k (1 - Q^D_k(t_f)); their
+intervals collapse to the value.
+
+The controller only needs the :class:`agents.base.Controller` interface (and optionally
+``reset(sim)`` and ``open_loop``); evaluation never looks inside it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from swarm_env import Rollout, Scenario, Simulator, initial_layout, load_scenario
+from swarm_env.stats import SurvivalCurves, mean_interval, survival_curves, wilson_interval
+
+__all__ = ["evaluate_controller", "summary"]
+
+
+def evaluate_controller(
+    controller: Any,
+    scenario: Scenario | str,
+    mode: str = "P0",
+    runs: int = 200,
+    seed: int = 0,
+    layout_seed: int | None = 0,
+    *,
+    dtype: torch.dtype = torch.float32,
+    record_positions: bool = False,
+) -> dict[str, Any]:
+    """Roll ``controller`` out in ``runs`` engagements (one batch) and summarise.
+
+    Args:
+        controller: anything with ``__call__(state)`` (see :class:`agents.base.Controller`), or
+            None for stationary defenders.
+        scenario: a :class:`Scenario` or a name / path for :func:`load_scenario`.
+        mode: "P0" (Monte Carlo) or a deterministic mode "P1", "P2", "P3".
+        runs: number of realisations (P0). In the deterministic modes the batch is 1 when a
+            ``layout_seed`` is given (all realisations would be identical), else ``runs`` layouts.
+        seed: seed of the simulator (P0 draws, and the layouts when ``layout_seed`` is None).
+        layout_seed: one shared initial layout (``initial_layout(scenario, layout_seed)``), or None.
+        dtype: simulator precision.
+        record_positions: also return the positions (kept only for realisation 0, as numpy).
+
+    Returns:
+        A dict: ``scenario``, ``mode``, ``runs``, ``seed``, ``layout_seed``, ``hvu_survival``,
+        ``attackers_destroyed``, ``defenders_lost`` (each ``{"mean", "lo", "hi"}``, 95 %; HVU:
+        Wilson interval in P0), ``attackers_destroyed_fraction``, ``defenders_lost_fraction``,
+        ``hvu_hazard`` (deterministic modes: -log Q_0(t_f), which does not underflow), ``wall_s``,
+        ``curves`` (a :class:`SurvivalCurves`) and, when asked, ``positions`` (dict of numpy arrays
+        of realisation 0: attacker_pos, defender_pos, attacker_q, defender_q, hvu_pos).
+        :func:`summary` turns it into plain JSON.
+    """
+    sc = load_scenario(scenario) if not isinstance(scenario, Scenario) else scenario
+    if mode not in ("P0", "P1", "P2", "P3"):
+        raise ValueError(f"mode must be one of P0, P1, P2, P3, got {mode!r}")
+    if isinstance(runs, bool) or int(runs) < 1:
+        raise ValueError(f"runs must be a positive integer, got {runs!r}")
+    runs = int(runs)
+    sc = sc.replace(mode=mode)
+    batch = runs if (mode == "P0" or layout_seed is None) else 1
+    t0 = time.perf_counter()
+    sim = Simulator(sc, batch_size=batch, seed=seed, dtype=dtype)
+    if layout_seed is not None:
+        att, dfd = initial_layout(sc, layout_seed, dtype=dtype)
+        sim.reset(attacker_pos=att, defender_pos=dfd)
+    else:
+        sim.reset()
+    if controller is not None and hasattr(controller, "reset"):
+        controller.reset(sim)
+    with torch.no_grad():
+        hist = sim.rollout(controller, record_positions=record_positions)
+    wall = time.perf_counter() - t0
+    out = _summarise(hist, sc, mode, batch, seed, layout_seed)
+    out["wall_s"] = wall
+    if record_positions:
+        out["positions"] = dict(
+            attacker_pos=hist.attacker_pos[:, 0].double().numpy(), defender_pos=hist.defender_pos[:, 0].double().numpy(),
+            attacker_q=hist.attacker_q[:, 0].double().numpy(), defender_q=hist.defender_q[:, 0].double().numpy(),
+            hvu_pos=hist.final.hvu_pos[0].double().numpy(),
+        )
+    return out
+
+
+def _interval(mean: float, lo: float, hi: float) -> dict[str, float]:
+    return {"mean": float(mean), "lo": float(lo), "hi": float(hi)}
+
+
+def _summarise(hist: Rollout, sc: Scenario, mode: str, batch: int, seed: int, layout_seed: int | None) -> dict[str, Any]:
+    hvu = hist.hvu_q[-1].double().numpy()  # (B,)
+    att_lost = (1.0 - hist.attacker_q[-1].double()).sum(-1).numpy()  # (B,)
+    def_lost = (1.0 - hist.defender_q[-1].double()).sum(-1).numpy()
+    if mode == "P0":
+        k = float(hvu.sum())
+        hvu_iv = _interval(k / batch, *wilson_interval(k, batch))
+    else:
+        hvu_iv = _interval(*mean_interval(hvu))
+    a_iv = _interval(*mean_interval(att_lost))
+    d_iv = _interval(*mean_interval(def_lost))
+    out: dict[str, Any] = dict(
+        scenario=sc.name, mode=mode, runs=batch, seed=seed, layout_seed=layout_seed,
+        n_attackers=sc.n_attackers, n_defenders=sc.n_defenders,
+        hvu_survival=hvu_iv, attackers_destroyed=a_iv, defenders_lost=d_iv,
+        attackers_destroyed_fraction=a_iv["mean"] / sc.n_attackers,
+        defenders_lost_fraction=d_iv["mean"] / max(1, sc.n_defenders),
+    )
+    if mode != "P0":
+        out["hvu_hazard"] = float(-hist.hvu_log_q[-1].double().mean())
+        out["hvu_one_minus_q0"] = float(-np.mean(np.expm1(hist.hvu_log_q[-1].double().numpy())))
+    out["curves"] = survival_curves(hist)
+    return out
+
+
+def summary(result: dict[str, Any], curves: bool = True) -> dict[str, Any]:
+    """JSON-ready copy of an :func:`evaluate_controller` result (curves as lists, no positions)."""
+    out = {k: v for k, v in result.items() if k not in ("curves", "positions")}
+    if curves and isinstance(result.get("curves"), SurvivalCurves):
+        out["curves"] = result["curves"].to_dict()
+    for k, v in list(out.items()):
+        if isinstance(v, float) and not math.isfinite(v):
+            out[k] = None
+    return out
