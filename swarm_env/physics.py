@@ -23,12 +23,17 @@ import torch
 from .scenario import Scenario
 
 __all__ = [
+    "INTERACTIONS",
+    "NEIGHBOR_MIN_AGENTS",
     "Evaluation",
     "Params",
+    "damage_cutoff_sq",
     "damage_kernel",
     "evaluate",
+    "evaluate_all_pairs",
     "g_cohesion",
     "g_repulsion",
+    "resolve_interaction",
     "saturate",
 ]
 
@@ -100,6 +105,21 @@ def damage_kernel(x: torch.Tensor) -> torch.Tensor:
     return torch.erfc(x / _SQRT2)
 
 
+def damage_cutoff_sq(sigma: float, tolerance: float) -> float:
+    """Squared range r_c^2 beyond which the damage kernel Phi(r^2 / sigma) is below ``tolerance``.
+
+    Phi(r^2 / sigma) = erfc(r^2 / (sigma sqrt 2)) is decreasing in r, so with
+    r_c^2 = sigma sqrt(2) erfcinv(tolerance) every pair at r >= r_c has a rate of at most
+    lambda * tolerance; the neighbour path (:mod:`swarm_env.neighbors`) neglects exactly those
+    pairs, and its module docstring gives the resulting bound on the survival factors.
+    """
+    from scipy.special import erfcinv
+
+    if not 0.0 < tolerance < 1.0:
+        raise ValueError(f"tolerance must lie in (0, 1), got {tolerance!r}")
+    return float(sigma * _SQRT2 * erfcinv(tolerance))
+
+
 def saturate(a: torch.Tensor, a_max: float) -> torch.Tensor:
     """Scale each 3-vector of ``a`` so its norm is at most ``a_max`` (direction kept)."""
     n2 = (a * a).sum(-1, keepdim=True)
@@ -130,6 +150,21 @@ def _chunk_size(n: int, m: int) -> int:
     return max(1, (1 << 19) // max(1, n * (n + m)))
 
 
+INTERACTIONS = ("auto", "all_pairs", "neighbor")
+# "auto" uses the neighbour path from this many agents (N + M) on; measured with
+# benchmarks/bench_scale.py on CPU, float32 (the two paths break even at a few hundred agents)
+NEIGHBOR_MIN_AGENTS = 600
+
+
+def resolve_interaction(interaction: str, n_agents: int) -> str:
+    """The path ("all_pairs" or "neighbor") that ``interaction`` selects for N + M agents."""
+    if interaction not in INTERACTIONS:
+        raise ValueError(f"interaction must be one of {INTERACTIONS}, got {interaction!r}")
+    if interaction == "auto":
+        return "neighbor" if n_agents >= NEIGHBOR_MIN_AGENTS else "all_pairs"
+    return interaction
+
+
 def evaluate(
     p: Params,
     x: torch.Tensor,
@@ -139,8 +174,53 @@ def evaluate(
     c_def: torch.Tensor,
     e_att: torch.Tensor,
     e_def: torch.Tensor,
+    *,
+    interaction: str = "all_pairs",
+    kernel_tolerance: float = 1e-6,
+    compile: bool = False,
+    neighbor_cache=None,
 ) -> Evaluation:
-    """Forces and attrition log-factors of one configuration.
+    """Forces and attrition log-factors of one configuration, by the chosen interaction path.
+
+    Args:
+        p, x, s, h, c_att, c_def, e_att, e_def: as :func:`evaluate_all_pairs`.
+        interaction: "all_pairs" (the reference: every pair, O((N + M)^2) per engagement),
+            "neighbor" (cell lists, :func:`swarm_env.neighbors.evaluate_neighbors`: O(N + M) at
+            constant density) or "auto" (by N + M, see :data:`NEIGHBOR_MIN_AGENTS`).
+        kernel_tolerance: damage-kernel cut-off of the neighbour path (:func:`damage_cutoff_sq`).
+        compile: run the all-pairs kernel through ``torch.compile``
+            (:func:`swarm_env.compiled.compiled_all_pairs`; eager with a warning if that fails).
+        neighbor_cache: a :class:`swarm_env.neighbors.NeighborLists` (Verlet lists reused
+            across calls) for the neighbour path; None builds fresh lists.
+    """
+    path = resolve_interaction(interaction, x.shape[1] + s.shape[1])
+    if path == "neighbor":
+        from .neighbors import evaluate_neighbors
+
+        return evaluate_neighbors(p, x, s, h, c_att, c_def, e_att, e_def, kernel_tolerance=kernel_tolerance,
+                                  cache=neighbor_cache)
+    if compile:
+        from .compiled import compiled_all_pairs
+
+        return compiled_all_pairs(p, x, s, h, c_att, c_def, e_att, e_def)
+    return evaluate_all_pairs(p, x, s, h, c_att, c_def, e_att, e_def)
+
+
+def evaluate_all_pairs(
+    p: Params,
+    x: torch.Tensor,
+    s: torch.Tensor,
+    h: torch.Tensor,
+    c_att: torch.Tensor,
+    c_def: torch.Tensor,
+    e_att: torch.Tensor,
+    e_def: torch.Tensor,
+    _kernel_fn=None,
+) -> Evaluation:
+    """Forces and attrition log-factors of one configuration, from every pair (the reference).
+
+    Engagements are evaluated in chunks (see :func:`_chunk_size`); ``_kernel_fn`` replaces the
+    per-chunk kernel (:mod:`swarm_env.compiled` passes its compiled version of it).
 
     Args:
         p: physics constants.
@@ -151,10 +231,11 @@ def evaluate(
     b, n, _ = x.shape
     m = s.shape[1]
     step = _chunk_size(n, m)
+    fn = _evaluate if _kernel_fn is None else _kernel_fn
     if b <= step:
-        return _evaluate(p, x, s, h, c_att, c_def, e_att, e_def)
+        return fn(p, x, s, h, c_att, c_def, e_att, e_def)
     parts = [
-        _evaluate(p, x[i : i + step], s[i : i + step], h[i : i + step], c_att[i : i + step],
+        fn(p, x[i : i + step], s[i : i + step], h[i : i + step], c_att[i : i + step],
                   c_def[i : i + step], e_att[i : i + step], e_def[i : i + step])
         for i in range(0, b, step)
     ]

@@ -127,6 +127,18 @@ class Scenario(BaseModel):
     attacker_direction: Vec3 = (1.0, 0.0, 0.0)
     defender_radius: NonNeg = 8.0
     defender_cap_angle: Annotated[float, BeforeValidator(_number), Field(gt=0, le=180)] = 60.0
+    # numerics of the pairwise evaluation (how, not what: swarm_env.physics.evaluate)
+    interaction: Literal["auto", "all_pairs", "neighbor"] = "auto"
+    """Pair path: "all_pairs" (every pair, the reference, O((N + M)^2)), "neighbor" (cell lists,
+    O(N + M) at constant density, swarm_env.neighbors) or "auto" (neighbour path from
+    swarm_env.physics.NEIGHBOR_MIN_AGENTS agents N + M on)."""
+    kernel_tolerance: Annotated[float, BeforeValidator(_number), Field(gt=0, le=1e-2)] = 1e-6
+    """Neighbour path: pairs whose damage kernel Phi is below this are neglected (a rate error of
+    at most lambda * kernel_tolerance per neglected pair; bound in swarm_env.neighbors)."""
+    neighbor_skin: NonNeg = 1.0
+    """Neighbour path: Verlet skin (length); pair lists are reused until an agent moves skin / 2."""
+    compile_kernel: bool = False
+    """All-pairs path: run the pairwise kernel through torch.compile (eager fallback with a warning)."""
 
     @model_validator(mode="after")
     def _check_consistency(self) -> Scenario:

@@ -41,7 +41,8 @@ from dataclasses import dataclass, fields, replace
 import torch
 
 from . import rng
-from .physics import Evaluation, Params, evaluate, saturate
+from .neighbors import NeighborLists
+from .physics import Evaluation, Params, evaluate, resolve_interaction, saturate
 from .scenario import Scenario, load_scenario
 
 __all__ = ["Controller", "Rollout", "SimState", "Simulator", "initial_layout"]
@@ -162,6 +163,9 @@ class Simulator:
         self._state: SimState | None = None
         self._eval: Evaluation | None = None
         self._layout_cache: dict[str, torch.Tensor] = {}
+        # pair path (scenario.interaction; "auto" by N + M): "all_pairs" or "neighbor"
+        self.interaction = resolve_interaction(sc.interaction, sc.n_attackers + sc.n_defenders)
+        self._neighbors = NeighborLists(sc.neighbor_skin) if self.interaction == "neighbor" else None
 
     # -- seeding ------------------------------------------------------------------------------
     def _set_keys(self, seed: int | Sequence[int], ids: torch.Tensor) -> None:
@@ -214,7 +218,10 @@ class Simulator:
 
     def _evaluate(self, st: SimState) -> Evaluation:
         ca, cd, ea, ed = self._weights(st)
-        return evaluate(self.params, st.attacker_pos, st.defender_pos, st.hvu_pos, ca, cd, ea, ed)
+        sc = self.scenario
+        return evaluate(self.params, st.attacker_pos, st.defender_pos, st.hvu_pos, ca, cd, ea, ed,
+                        interaction=self.interaction, kernel_tolerance=sc.kernel_tolerance,
+                        compile=sc.compile_kernel, neighbor_cache=self._neighbors)
 
     # -- reset --------------------------------------------------------------------------------
     def _broadcast(self, name: str, value, shape: tuple[int, ...]) -> torch.Tensor:
