@@ -19,7 +19,7 @@ def test_autograd_gradient_matches_finite_differences(mode: str) -> None:
     obj = TrajectoryObjective(sc, mode, layout_seed=1, order=8, dtype="float64", w_attackers=0.1, w_defenders=0.2)
     guesses = dict(heuristic_guesses(obj.scenario, obj.defender_pos.numpy(), 8))
     x = guesses["shell r=3 arrive=4"][:, 2:] + np.random.default_rng(0).normal(size=obj.free_shape) * 0.3
-    loss, g, _ = obj.value_and_grad(x)
+    _, g, _ = obj.value_and_grad(x)
     assert np.abs(g).max() > 1e-6  # the defenders are in the fight: a real test
     rng = np.random.default_rng(1)
     eps = 1e-5

@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="shared initial layout (default: the trajectory's, else 0); -1: one layout per run")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="scenario override (repeatable)")
     p.add_argument("--out", default=None, help="folder for evaluation.json and figures (default: print only)")
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -53,7 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=5)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="scenario override (repeatable)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: small tensors; on a shared machine parallel regions wait for descheduled threads)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

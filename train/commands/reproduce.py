@@ -31,11 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
     p.add_argument("--layout-seed", type=int, default=0)
     p.add_argument("--order", type=int, default=15)
-    p.add_argument("--iters", type=int, default=100, help="Adam iterations from the heuristic start")
+    p.add_argument("--iters", type=int, default=50, help="Adam iterations from the heuristic start")
     p.add_argument("--stationary-iters", type=int, default=10)
     p.add_argument("--mode-a", default="P2", choices=["P1", "P2", "P3"], help="model optimised for finding (a)")
     p.add_argument("--time-limit", type=float, default=540.0, help="seconds per optimisation")
-    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--no-progress", action="store_true")
 
 
