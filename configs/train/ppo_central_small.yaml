@@ -1,0 +1,27 @@
+# PPO with one centralised controller for all defenders (global state in, M x 3 actions out),
+# through the batched VecEnv's centralised layout, on small_20v5; trained in P2, evaluated in P0.
+name: ppo_central_small
+scenario: small_20v5
+layout: centralised
+algo: ppo
+algo_kwargs:
+  learning_rate: 3e-4
+  n_steps: 64              # 64 decisions x 64 engagements = 4,096 samples per update
+  batch_size: 512
+  n_epochs: 10
+  gamma: 0.99
+  gae_lambda: 0.95
+policy:
+  net_arch: [256, 256]
+  activation: tanh
+  log_std_init: -0.5
+env:
+  mode: P2
+  shaping_attackers: 0.02
+n_envs: 64
+total_timesteps: 6e5
+seed: 0
+normalize: {obs: true, reward: false}
+eval: {freq: 2e5, episodes: 100, mode: P0, layout_seed: 0}
+checkpoint: {freq: 1e5, keep: 3}
+torch_threads: 1   # robust on a loaded 2-core machine (intra-op threads stall when a core is busy)

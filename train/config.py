@@ -1,0 +1,239 @@
+"""Strict schema of training configs (``configs/train/*.yaml``) and ``--set`` overrides.
+
+Every key is known: an unknown key, a wrong type or a bad value is a :class:`ConfigError`
+naming the dotted field, the value and what is allowed. Numbers PyYAML reads as strings
+(``3e-4``) are accepted as numbers. Scenario overrides are validated by the scenario schema and
+SB3 hyperparameters against the algorithm's own signature.
+
+Example::
+
+    name: ppo_shared_small
+    scenario: small_20v5
+    layout: shared            # one policy for all defenders (batched VecEnv), or centralised
+    algo: ppo                 # ppo | sac | td3
+    algo_kwargs: {learning_rate: 3e-4, n_steps: 32, batch_size: 2048}
+    policy: {net_arch: [128, 128], activation: tanh}
+    env: {mode: P2, shaping_attackers: 0.02}
+    n_envs: 64                # engagements stepped as one batch
+    total_timesteps: 2e6      # SB3 timesteps: slot decisions (shared layout: engagement x defender)
+    seed: 0
+    eval: {freq: 2e5, episodes: 100, mode: P0}
+    checkpoint: {freq: 1e5}
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from swarm_env import ScenarioError, load_scenario
+
+__all__ = ["ConfigError", "TrainConfig", "algo_class", "apply_overrides", "load_train_config"]
+
+_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+
+
+class ConfigError(ValueError):
+    """An invalid training config; the message names the field."""
+
+
+def _num(v: Any) -> Any:
+    if isinstance(v, bool):
+        raise ValueError("a boolean is not a number")
+    if isinstance(v, str) and _NUMBER.match(v.strip()):
+        return float(v)
+    return v
+
+
+def _int(v: Any) -> Any:
+    v = _num(v)
+    if isinstance(v, float):
+        if not v.is_integer():
+            raise ValueError(f"{v!r} is not a whole number")
+        return int(v)
+    return v
+
+
+PosInt = Annotated[int, BeforeValidator(_int), Field(ge=1)]
+NonNegInt = Annotated[int, BeforeValidator(_int), Field(ge=0)]
+NonNeg = Annotated[float, BeforeValidator(_num), Field(ge=0, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EnvSection(_Strict):
+    """Environment options (see :func:`swarm_env.episode.make_config`)."""
+
+    mode: Literal["P0", "P1", "P2", "P3"] = "P2"
+    action_repeat: PosInt | None = None
+    k_attackers: NonNegInt = 8
+    k_defenders: NonNegInt = 4
+    shaping_attackers: NonNeg = 0.0
+    shaping_defenders: NonNeg = 0.0
+    max_cycles: PosInt | None = None
+    obs_clip: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 10.0
+
+
+class PolicySection(_Strict):
+    net_arch: list[PosInt] = [128, 128]
+    activation: Literal["tanh", "relu"] = "tanh"
+    log_std_init: Annotated[float, BeforeValidator(_num)] | None = None
+
+
+class NormalizeSection(_Strict):
+    obs: bool = True
+    reward: bool = False
+    clip_obs: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 10.0
+
+
+class EvalSection(_Strict):
+    """Periodic P0 evaluation during training; the best model is kept."""
+
+    freq: NonNegInt = 100_000  # timesteps between evaluations (0: only at the end)
+    episodes: PosInt = 100  # realisations per evaluation (one batch)
+    mode: Literal["P0", "P1", "P2", "P3"] = "P0"
+    layout_seed: NonNegInt | None = 0  # one shared layout (None: every realisation its own)
+    seed: NonNegInt = 12345
+
+
+class CheckpointSection(_Strict):
+    freq: NonNegInt = 100_000  # timesteps between checkpoints (0: only at the end)
+    keep: PosInt = 3
+
+
+class TrainConfig(_Strict):
+    name: str = "train"
+    scenario: str = "small_20v5"
+    scenario_overrides: dict[str, Any] = {}
+    layout: Literal["shared", "centralised"] = "shared"
+    algo: Literal["ppo", "sac", "td3"] = "ppo"
+    algo_kwargs: dict[str, Any] = {}
+    policy: PolicySection = PolicySection()
+    env: EnvSection = EnvSection()
+    n_envs: PosInt = 16
+    total_timesteps: PosInt = 100_000
+    seed: NonNegInt = 0
+    normalize: NormalizeSection = NormalizeSection()
+    eval: EvalSection = EvalSection()
+    checkpoint: CheckpointSection = CheckpointSection()
+    device: str = "cpu"
+    torch_threads: PosInt | None = None
+
+    @field_validator("algo_kwargs", mode="before")
+    @classmethod
+    def _coerce_numbers(cls, v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: _num(x) if isinstance(x, str) else x for k, x in v.items()}
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> TrainConfig:
+        try:
+            load_scenario(self.scenario, **self.scenario_overrides)
+        except ScenarioError as exc:
+            raise ValueError(f"scenario / scenario_overrides: {exc}") from None
+        cls = algo_class(self.algo)
+        managed = sorted(set(self.algo_kwargs) & _MANAGED)
+        if managed:
+            raise ValueError(f"algo_kwargs: {managed} are set by the trainer (use the config's own fields)")
+        allowed = set(inspect.signature(cls.__init__).parameters) - _MANAGED - {"self"}
+        unknown = sorted(set(self.algo_kwargs) - allowed)
+        if unknown:
+            raise ValueError(
+                f"algo_kwargs: unknown hyperparameter(s) {unknown} for {cls.__name__}; allowed: {sorted(allowed)}"
+            )
+        return self
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of the environments (every face takes the same)."""
+        e = self.env.model_dump()
+        out = {"scenario": self.scenario, **self.scenario_overrides, "mode": e.pop("mode"), "obs_clip": e.pop("obs_clip")}
+        out.update({k: v for k, v in e.items() if v is not None})
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump()
+
+
+# trainer-owned arguments of the SB3 constructors
+_MANAGED = {"policy", "env", "seed", "verbose", "tensorboard_log", "policy_kwargs", "device", "_init_setup_model"}
+
+
+def algo_class(name: str):
+    from stable_baselines3 import PPO, SAC, TD3
+
+    return {"ppo": PPO, "sac": SAC, "td3": TD3}[name]
+
+
+def apply_overrides(data: dict[str, Any], items: list[str] | None) -> dict[str, Any]:
+    """Apply ``--set a.b=value`` items (values parsed as YAML) to a nested dict copy."""
+    import copy
+
+    out = copy.deepcopy(data)
+    for item in items or []:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. --set algo_kwargs.learning_rate=1e-4")
+        key, value = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = out
+        for p in parts[:-1]:
+            nxt = node.get(p)
+            if nxt is None:
+                nxt = node[p] = {}
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {key}: {p!r} is not a section")
+            node = nxt
+        node[parts[-1]] = yaml.safe_load(value)
+    return out
+
+
+def _format(exc: ValidationError, source: str) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            lines.append(f"unknown key {loc!r}")
+        elif loc:
+            lines.append(f"{loc} = {err.get('input')!r}: {msg}")
+        else:
+            lines.append(msg)
+    return f"invalid training config ({source}):\n  " + "\n  ".join(lines)
+
+
+def config_dir() -> Path:
+    return Path(os.environ.get("SWARM_CONFIG_DIR", Path(__file__).resolve().parent.parent / "configs"))
+
+
+def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: list[str] | None = None) -> TrainConfig:
+    """Load ``configs/train/NAME.yaml`` (by name or path) or a dict, apply ``--set`` overrides, validate."""
+    if isinstance(spec, dict):
+        data, source = spec, "mapping"
+    else:
+        path = Path(spec)
+        if not path.exists() and not path.suffix:
+            path = config_dir() / "train" / f"{spec}.yaml"
+        if not path.exists():
+            known = sorted(p.stem for p in (config_dir() / "train").glob("*.yaml"))
+            raise ConfigError(f"training config {str(spec)!r} not found; give a path or one of {known}")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
+        data.setdefault("name", path.stem)
+        source = str(path)
+    data = apply_overrides(data, overrides)
+    try:
+        return TrainConfig(**data)
+    except ValidationError as exc:
+        raise ConfigError(_format(exc, source)) from None
