@@ -1,1 +1,36 @@
-"""Decision makers: heuristic controllers, Bernstein trajectories and their optimiser, learned policies."""
+"""Decision makers behind one controller interface (:mod:`agents.base`).
+
+* :class:`~agents.base.StationaryController` — the paper's unoptimised baseline;
+* :class:`~agents.heuristics.GreedyPursuit`, :class:`~agents.heuristics.ScreenFormation` —
+  closed-loop heuristics;
+* :class:`~agents.trajectory.TrajectoryController` — open-loop Bernstein trajectories
+  (:mod:`agents.bernstein`, optimised by :mod:`agents.optimizer`);
+* :class:`~agents.policy.PolicyController` — trained Stable-Baselines3 policies.
+
+:func:`resolve_controller` turns a user's ``--controller`` spec (a name, a trajectory file, a
+training run folder or model file) into one of them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .heuristics import GreedyPursuit, ScreenFormation
+from .registry import available_names, register_name, register_resolver, resolve_controller
+
+__all__ = ["GreedyPursuit", "ScreenFormation", "available_names", "register_name", "register_resolver",
+           "resolve_controller"]
+
+register_name("greedy", lambda scenario: GreedyPursuit())
+register_name("screen", lambda scenario: ScreenFormation())
+
+
+@register_resolver
+def _trained_policy(spec: str, scenario):
+    """A ``swarm train`` run folder, or a model ``.zip`` inside one."""
+    from .policy import PolicyController, is_run_folder
+
+    p = Path(spec)
+    if not p.exists() or not (p.suffix == ".zip" or p.is_dir()) or not is_run_folder(p):
+        return None
+    return PolicyController.load(p)

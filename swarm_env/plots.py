@@ -17,7 +17,7 @@ import numpy as np
 
 from .stats import SurvivalCurves
 
-__all__ = ["fade", "plot_survival", "plot_trajectories"]
+__all__ = ["fade", "plot_comparison", "plot_survival", "plot_trajectories"]
 
 ATTACKER_RGB = np.array([0.85, 0.1, 0.1])
 DEFENDER_RGB = np.array([0.0, 0.8, 0.85])
@@ -100,3 +100,34 @@ def plot_trajectories(
         if path is not None:
             fig.savefig(path, dpi=120)
         plt.close(fig)
+
+
+def plot_comparison(rows: list[dict], path: str | os.PathLike[str], title: str = "") -> None:
+    """Bars with 95 % intervals of HVU survival, attackers destroyed and defenders lost per controller.
+
+    Args:
+        rows: dicts with ``label`` and ``hvu_survival`` / ``attackers_destroyed`` /
+            ``defenders_lost`` each ``{"mean", "lo", "hi"}`` (as :func:`train.evaluation.summary`).
+    """
+    labels = [r["label"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(4.2 * 3, 0.45 * len(rows) + 2.2))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    y = np.arange(len(rows))
+    for ax, key, name in zip(axes, ("hvu_survival", "attackers_destroyed", "defenders_lost"),
+                             ("HVU survival at t_f", "attackers destroyed", "defenders lost")):
+        m = np.array([r[key]["mean"] for r in rows])
+        lo = np.array([r[key]["lo"] for r in rows])
+        hi = np.array([r[key]["hi"] for r in rows])
+        ax.barh(y, m, xerr=np.stack([m - lo, hi - m]), color=[colours[i % len(colours)] for i in range(len(rows))],
+                capsize=3, alpha=0.85)
+        ax.set_yticks(y, labels if ax is axes[0] else [""] * len(rows))
+        ax.invert_yaxis()
+        ax.set_title(name)
+        ax.grid(axis="x", alpha=0.3)
+        if key == "hvu_survival":
+            ax.set_xlim(0, 1.0)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -33,7 +33,10 @@ def mean_interval(samples: np.ndarray, z: float = Z95) -> tuple[float, float, fl
     if x.size < 2:
         return m, m, m
     half = z * float(x.std(ddof=1)) / math.sqrt(x.size)
-    return m, m - half, m + half
+    lo, hi = m - half, m + half
+    if x.min() >= 0:  # a non-negative quantity (a count): its mean's interval stays >= 0
+        lo = max(lo, 0.0)
+    return m, lo, hi
 
 
 @dataclass

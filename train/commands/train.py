@@ -1,0 +1,56 @@
+"""``swarm train --config configs/train/NAME.yaml [--set key=value ...] [--out DIR | --resume DIR]``.
+
+Trains defenders with SB3 (PPO, SAC, TD3) on the batched environments; see
+:mod:`train.training` for the run folder, evaluation and checkpoint behaviour.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import yaml
+
+NAME = "train"
+HELP = "Train defender policies with Stable-Baselines3 from a YAML config (resumable)."
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="training config: a name in configs/train/ or a YAML path")
+    p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE",
+                   help="override any config key, dotted for sections (e.g. algo_kwargs.learning_rate=1e-4)")
+    p.add_argument("--out", help="run folder (default runs/{scenario}__{name}__{seed}__{time})")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its newest checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import TrainConfig, load_train_config
+    from ..runs import run_name
+    from ..training import train
+
+    if args.resume:
+        folder = Path(args.resume)
+        cfg_file = folder / "config.yaml"
+        if not cfg_file.exists():
+            raise FileNotFoundError(f"--resume {folder}: no config.yaml there (not a training run folder)")
+        raw = yaml.safe_load(cfg_file.read_text())
+        cfg = load_train_config(raw.get("train", raw), args.overrides)
+        if args.overrides:
+            print("note: --set with --resume changes only this session's settings", file=sys.stderr)
+        out = folder
+    else:
+        if not args.config:
+            raise ValueError("give --config NAME_OR_PATH (or --resume DIR)")
+        cfg = load_train_config(args.config, args.overrides)
+        out = Path(args.out) if args.out else Path("runs") / run_name(cfg.scenario, cfg.name, cfg.seed)
+    assert isinstance(cfg, TrainConfig)
+    res = train(cfg, out, resume=bool(args.resume), argv=sys.argv, progress=not args.no_progress)
+    ev = res["final_eval"]
+    h = ev["hvu_survival"]
+    print(f"\n{cfg.name}: {res['timesteps']} timesteps; final {ev['mode']} evaluation over {ev['runs']} runs: "
+          f"HVU survival {h['mean']:.3f} [{h['lo']:.3f}, {h['hi']:.3f}], attackers destroyed "
+          f"{ev['attackers_destroyed']['mean']:.2f}, defenders lost {ev['defenders_lost']['mean']:.2f}")
+    print(f"run folder: {out}")
+    return 0
