@@ -14,14 +14,14 @@ algo_kwargs:
 policy:
   net_arch: [256, 256]
   activation: tanh
-  log_std_init: -0.5
+  log_std_init: -2.0      # small exploration noise: random accelerations scatter defenders away from the fight
 env:
-  mode: P2
-  shaping_attackers: 0.02
+  mode: P0                # trained on what is evaluated (P2-trained PPO drifted away from the fight in our runs)
+  shaping_attackers: 0.05
 n_envs: 64
 total_timesteps: 6e5
 seed: 0
-normalize: {obs: true, reward: false}
+normalize: {obs: false, reward: false}   # observations are built at order one; VecNormalize blows up near-constant Q features
 eval: {freq: 2e5, episodes: 100, mode: P0, layout_seed: 0}
 checkpoint: {freq: 1e5, keep: 3}
 torch_threads: 1   # robust on a loaded 2-core machine (intra-op threads stall when a core is busy)

@@ -16,12 +16,12 @@ policy:
   net_arch: [128, 128]
   activation: relu
 env:
-  mode: P2
-  shaping_attackers: 0.02
+  mode: P0                # trained on what is evaluated (P2-trained PPO drifted away from the fight in our runs)
+  shaping_attackers: 0.05
 n_envs: 16
 total_timesteps: 4e5
 seed: 0
-normalize: {obs: true, reward: false}
+normalize: {obs: false, reward: false}   # observations are built at order one; VecNormalize blows up near-constant Q features
 eval: {freq: 1e5, episodes: 100, mode: P0, layout_seed: 0}
 checkpoint: {freq: 1e5, keep: 2}
 torch_threads: 1   # robust on a loaded 2-core machine (intra-op threads stall when a core is busy)
