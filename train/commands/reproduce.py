@@ -184,7 +184,14 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
           f"**{'yes' if b['p2_p3_track_better'] else 'no'}**.",
           f"- Does P1 overestimate the HVU's survival (P1's Q0(tf) above P0's 95 % interval)? "
           f"**{'yes' if b['p1_overestimates_hvu'] else 'no'}**.",
-          "", "![models](b_models.png)", "", "![trajectories](b_trajectories.png)", ""]
+          ]
+    e = b["error_vs_p0"]
+    if min(e["P2"]["hvu"]["final"], e["P3"]["hvu"]["final"]) >= e["P1"]["hvu"]["final"] - 0.02:
+        L.append(f"- But P2 and P3 overestimate the HVU's survival as much as P1 does (HVU error at t_f: P1 "
+                 f"{e['P1']['hvu']['final']:+.3f}, P2 {e['P2']['hvu']['final']:+.3f}, P3 {e['P3']['hvu']['final']:+.3f}): "
+                 "here the advantage of P2 and P3 is in the attacker and defender curves only, unlike the paper, where "
+                 "P1 alone overestimates the HVU's survival.")
+    L += ["", "![models](b_models.png)", "", "![trajectories](b_trajectories.png)", ""]
     return "\n".join(L)
 
 
