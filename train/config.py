@@ -104,6 +104,22 @@ class EvalSection(_Strict):
     seed: NonNegInt = 12345
 
 
+class PretrainSection(_Strict):
+    """Behaviour cloning from a heuristic before RL (a warm start).
+
+    With the default scenarios a near-stationary initial policy never meets the swarm, so the
+    HVU is always lost and no attacker is destroyed: the RL signal is exactly zero. Cloning a
+    heuristic (``greedy``: pursuit with one-to-one assignment) first puts the policy where the
+    reward lives; RL then improves on it under the evaluated model.
+    """
+
+    controller: str = "greedy"
+    decisions: PosInt = 240  # decisions of the VecEnv driven by the heuristic (all slots at once)
+    epochs: PosInt = 20
+    batch_size: PosInt = 1024
+    lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
+
+
 class CheckpointSection(_Strict):
     freq: NonNegInt = 100_000  # timesteps between checkpoints (0: only at the end)
     keep: PosInt = 3
@@ -124,6 +140,7 @@ class TrainConfig(_Strict):
     normalize: NormalizeSection = NormalizeSection()
     eval: EvalSection = EvalSection()
     checkpoint: CheckpointSection = CheckpointSection()
+    pretrain: PretrainSection | None = None
     device: str = "cpu"
     torch_threads: PosInt | None = None
 

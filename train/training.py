@@ -218,6 +218,75 @@ def build_model(cfg: TrainConfig, venv, tensorboard_log: str | None):
                device=cfg.device, **cfg.algo_kwargs)
 
 
+def _actor_actions(model, obs: torch.Tensor) -> torch.Tensor:
+    """The policy's deterministic action for ``obs``, differentiable (PPO: Gaussian mean)."""
+    if hasattr(model, "actor"):  # SAC, TD3: tanh-squashed deterministic actor
+        try:
+            return model.actor(obs, deterministic=True)
+        except TypeError:
+            return model.actor(obs)
+    return model.policy.get_distribution(obs).distribution.mean
+
+
+def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
+    """Behaviour cloning of ``cfg.pretrain.controller`` into the policy (see PretrainSection).
+
+    The heuristic drives the training VecEnv (its own batched simulator, so the demonstrations
+    come from the training distribution of layouts); slots of dead defenders are left out.
+    """
+    from agents import resolve_controller
+
+    p = cfg.pretrain
+    assert p is not None
+    raw = venv.unwrapped if hasattr(venv, "unwrapped") else venv
+    while hasattr(raw, "venv"):
+        raw = raw.venv
+    sim = raw.simulator
+    expert = resolve_controller(p.controller, sim.scenario)
+    u_max = sim.scenario.defender_max_accel
+    obs = venv.reset()
+    if hasattr(expert, "reset"):
+        expert.reset(sim)
+    xs, ys = [], []
+    for _ in range(p.decisions):
+        st = sim.state
+        a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
+        act = a.reshape(venv.num_envs, -1).numpy()
+        if raw.layout == "shared":
+            keep = st.defender_alive.reshape(-1).numpy() if sim.mode in ("P0", "P3") else slice(None)
+            xs.append(obs[keep])
+            ys.append(act[keep])
+        else:
+            xs.append(obs)
+            ys.append(act)
+        obs, _, _, _ = venv.step(act)
+    import numpy as np
+
+    x = torch.as_tensor(np.concatenate(xs), dtype=torch.float32)
+    y = torch.as_tensor(np.concatenate(ys), dtype=torch.float32)
+    params = [q for q in model.policy.parameters() if q.requires_grad]
+    opt = torch.optim.Adam(params, lr=p.lr)
+    g = torch.Generator().manual_seed(cfg.seed)
+
+    def mse() -> float:
+        with torch.no_grad():
+            return float(torch.nn.functional.mse_loss(_actor_actions(model, x), y))
+
+    initial = mse()
+    for _ in range(p.epochs):
+        perm = torch.randperm(len(x), generator=g)
+        for i in range(0, len(x), p.batch_size):
+            idx = perm[i : i + p.batch_size]
+            loss = torch.nn.functional.mse_loss(_actor_actions(model, x[idx]), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    if hasattr(model, "actor_target"):  # keep the off-policy targets consistent with the clone
+        model.actor_target.load_state_dict(model.actor.state_dict())
+    venv.reset()
+    return {"samples": len(x), "initial_mse": initial, "final_mse": mse()}
+
+
 def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list[str] | None = None,
           progress: bool = True) -> dict[str, Any]:
     """Train per ``cfg`` into the run folder ``out`` (or continue it with ``resume=True``).
@@ -249,6 +318,11 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list
         venv = _make_env(cfg)
         model = build_model(cfg, venv, tb)
         start = 0
+        if cfg.pretrain is not None:
+            info = pretrain(model, venv, cfg)
+            write_json(run / "pretrain.json", info)
+            print(f"behaviour cloning from {cfg.pretrain.controller!r}: {info['samples']} samples, "
+                  f"action MSE {info['initial_mse']:.4f} -> {info['final_mse']:.4f}")
     remaining = cfg.total_timesteps - start
     evaluator = _Evaluate(run, cfg)
     checkpointer = _Checkpoint(run, cfg.checkpoint.freq, cfg.checkpoint.keep, cfg)

@@ -23,5 +23,6 @@ total_timesteps: 2e6
 seed: 0
 normalize: {obs: false, reward: false}   # observations are built at order one; VecNormalize blows up near-constant Q features
 eval: {freq: 4e5, episodes: 100, mode: P0, layout_seed: 0}
+pretrain: {controller: greedy, decisions: 240, epochs: 20}   # behaviour cloning warm start: without it the reward is exactly 0
 checkpoint: {freq: 2e5, keep: 3}
 torch_threads: 1   # robust on a loaded 2-core machine (intra-op threads stall when a core is busy)

@@ -126,3 +126,12 @@ def test_policy_trained_on_an_easy_variant_beats_stationary(tmp_path):
     # honest margin: the learned policy's lower 95 % bound above the stationary upper bound
     assert learned["hvu_survival"]["lo"] > stationary["hvu_survival"]["hi"], (learned["hvu_survival"],
                                                                              stationary["hvu_survival"])
+
+
+def test_behaviour_cloning_warm_start_imitates_the_heuristic(tmp_path):
+    cfg = load_train_config({**TINY, "pretrain": {"controller": "greedy", "decisions": 10, "epochs": 30}})
+    res = train(cfg, tmp_path / "bc", progress=False)
+    info = json.loads((tmp_path / "bc" / "pretrain.json").read_text())
+    assert info["samples"] > 0
+    assert info["final_mse"] < 0.5 * info["initial_mse"]
+    assert res["timesteps"] == TINY["total_timesteps"]

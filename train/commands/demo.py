@@ -4,9 +4,14 @@ Stages (each writes its own run folder under ``--out``):
 
 1. ``simulate``: stationary defenders on ``small_20v5`` in all four modes from one layout
    (P0 over 200 realisations), survival figure and JSON.
+2. ``optimize``: Bernstein trajectories under P2 with exact gradients (small budget), their
+   figures, then ``evaluate`` of them in P0.
+3. ``compare``: stationary, both heuristics, the Bernstein optimisation (P2) and a PPO policy
+   trained briefly (shared layout), all on the same P0 draws: table, JSON and bar plot.
 
-Further stages (optimise, train, compare) are appended as they land; each is the same call
-a user would type, so the demo shows exactly the commands of the README.
+Each stage is the same call a user would type, so the demo shows exactly the commands of the
+README; the budgets are small (``--budget`` scales them), so the learned policy and the
+optimisation are far from converged here: the shipped configs are the real budgets.
 """
 
 from __future__ import annotations
@@ -25,14 +30,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, help="scenario (default: the embedded small_20v5)")
     p.add_argument("--runs", type=int, default=200, help="P0 realisations")
+    p.add_argument("--budget", type=float, default=1.0, help="scale of the optimisation and training budgets")
 
 
 def stages(args: argparse.Namespace) -> list[tuple[str, list[str]]]:
     out = Path(args.out)
+    iters = max(2, round(20 * args.budget))
+    steps = max(20_480, round(300_000 * args.budget))
     return [
         ("simulate", ["simulate", "--scenario", args.scenario, "--mode", "all", "--runs", str(args.runs),
                       "--out", str(out / "simulate")]),
+        ("optimize", ["optimize", "--scenario", args.scenario, "--mode", "P2", "--order", "12", "--iters", str(iters),
+                      "--out", str(out / "optimize")]),
+        ("evaluate", ["evaluate", "--controller", str(out / "optimize"), "--scenario", args.scenario, "--mode", "P0",
+                      "--runs", str(args.runs), "--out", str(out / "evaluate")]),
+        ("compare", ["compare", "--config", "compare_small", "--out", str(out / "compare"),
+                     "--set", f"runs={args.runs}", "--set", f"scenario={args.scenario}",
+                     "--set", "controllers=" + _demo_controllers(out / "optimize"),
+                     "--set", f"optimize_defaults={{iters: {iters}, order: 12}}",
+                     "--set", f"train_set=[total_timesteps={steps}, eval.freq=0, checkpoint.freq=0]"]),
     ]
+
+
+def _demo_controllers(trajectory: Path) -> str:
+    """The demo's comparison: the Bernstein entry is the trajectory of the optimize stage."""
+    return ("[{label: stationary, spec: stationary}, {label: greedy pursuit, spec: greedy}, "
+            f"{{label: screen, spec: screen}}, {{label: Bernstein (P2), spec: '{trajectory}'}}, "
+            "{label: PPO shared, train: {config: ppo_shared_small}}]")
 
 
 def run(args: argparse.Namespace) -> int:
