@@ -232,7 +232,8 @@ class SweepConfig(_Strict):
             try:
                 out.append(JobSpec(**merged))
             except ValidationError as exc:
-                raise ValueError("; ".join(f"variants.{i}.{_loc(e)}: {_msg(e)}" for e in exc.errors())) from None
+                raise ValueError("; ".join(f"variants.{i}.{_loc(e)}: {_msg(e)}" if _loc(e) else f"variants.{i}.{_msg(e)}"
+                                           for e in exc.errors())) from None
         labels = [s.display for s in out]
         if len(set(labels)) != len(labels):
             raise ValueError(f"variants: labels must be unique, got {labels} (give each a label)")
@@ -1000,8 +1001,7 @@ def plot_heatmap(cfg: SweepConfig, cells: list[dict[str, Any]], path: str | Path
     n = len(panels)
     fig, axs = plt.subplots(1, n, figsize=(1.2 + 0.95 * len(xs) * n + 0.6 * n, 1.4 + 0.8 * len(ys)), squeeze=False,
                             constrained_layout=True)
-    cmap = matplotlib.colormaps["viridis"].copy()
-    cmap.set_bad("#d0d0d0")
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="#d0d0d0")
     im = None
     for ax, panel in zip(axs[0], panels):
         grid = np.full((len(ys), len(xs)), np.nan)
