@@ -18,11 +18,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="comparison config: a name in configs/experiments/ or a YAML path")
     p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="override a config key")
     p.add_argument("--out", help="output folder (default runs/compare/NAME); reused artefacts are kept")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on a busy 2-core machine more threads stall)")
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from ..compare import load_compare_config, run_comparison
 
+    torch.set_num_threads(max(1, args.threads))
     cfg = load_compare_config(args.config, args.overrides)
     out = Path(args.out) if args.out else Path("runs") / "compare" / cfg.name
     run_comparison(cfg, out)

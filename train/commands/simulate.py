@@ -52,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="scenario field override")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     p.add_argument("--out", default="runs/simulate", help="output folder")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on a busy 2-core machine more threads stall)")
 
 
 def _resolve_controller(spec: str, scenario):
@@ -108,6 +110,7 @@ def simulate_mode(scenario, mode: str, runs: int, seed: int, layout, controller,
 def run(args: argparse.Namespace) -> int:
     if args.runs < 1:
         raise ValueError(f"--runs must be >= 1, got {args.runs}")
+    torch.set_num_threads(max(1, args.threads))
     scenario = load_scenario(args.scenario, **parse_overrides(args.overrides))
     dtype = getattr(torch, args.dtype)
     modes = list(MODES) if args.mode == "all" else [args.mode]
