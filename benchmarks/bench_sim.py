@@ -104,8 +104,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--backward-steps", type=int, default=20)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own, all cores)")
     ap.add_argument("--out", default="benchmarks/results/bench_sim.json")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     sc = load_scenario(args.scenario)
     dtype = getattr(torch, args.dtype)
     agents = sc.n_attackers + sc.n_defenders
