@@ -46,13 +46,16 @@ class PolicyController:
         obs_rms: VecNormalize's running mean / variance of observations (None: raw).
         clip_obs, epsilon: VecNormalize's clipping and epsilon.
         name: label in tables.
+        residual: a heuristic whose action (in units of u_max) the policy's is added to (the
+            sum clipped to the box), as in training with ``policy.residual``.
     """
 
     open_loop = False
 
     def __init__(self, model: Any, layout: str = "shared", k_attackers: int = 8, k_defenders: int = 4,
                  obs_clip: float = 10.0, action_repeat: int | None = None, obs_rms: Any = None,
-                 clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "policy") -> None:
+                 clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "policy",
+                 residual: str | None = None) -> None:
         if layout not in ("shared", "centralised"):
             raise ValueError(f"layout must be 'shared' or 'centralised', got {layout!r}")
         self.model = model
@@ -62,6 +65,8 @@ class PolicyController:
         self.obs_rms = obs_rms
         self.clip_obs, self.epsilon = clip_obs, epsilon
         self.name = name
+        self.residual = residual
+        self._base = None
         self._spec: ObservationSpec | None = None
         self._u: torch.Tensor | None = None
         self._every = 10
@@ -102,7 +107,8 @@ class PolicyController:
                 raise ValueError(f"{norm_file}: corrupt VecNormalize statistics ({exc})") from exc
         return cls(model, layout=cfg.layout, k_attackers=cfg.env.k_attackers, k_defenders=cfg.env.k_defenders,
                    obs_clip=cfg.env.obs_clip, action_repeat=cfg.env.action_repeat, obs_rms=obs_rms,
-                   clip_obs=cfg.normalize.clip_obs, name=name or f"{cfg.algo} {cfg.layout}")
+                   clip_obs=cfg.normalize.clip_obs, name=name or f"{cfg.algo} {cfg.layout}",
+                   residual=cfg.policy.residual)
 
     # -- controller interface ------------------------------------------------------------------
     def reset(self, sim: Simulator) -> None:
@@ -111,6 +117,12 @@ class PolicyController:
         self._every = self.action_repeat or max(1, round(0.5 / sim.dt))
         self._u_max = sc.defender_max_accel
         self._u = None
+        if self.residual:
+            from agents import resolve_controller
+
+            self._base = resolve_controller(self.residual, sc)
+            if hasattr(self._base, "reset"):
+                self._base.reset(sim)
         want = self.model.observation_space.shape[0]
         have = self._spec.obs_dim if self.layout == "shared" else self._spec.state_dim
         if want != have:
@@ -139,5 +151,8 @@ class PolicyController:
                 obs = global_state(state, self._spec).to(torch.float32).cpu().numpy()
             act, _ = self.model.predict(self._normalise(obs), deterministic=True)
             a = torch.as_tensor(np.asarray(act, dtype=np.float64).reshape(b, m, 3), dtype=state.defender_pos.dtype)
-            self._u = a.clamp(-1.0, 1.0) * self._u_max
+            a = a.clamp(-1.0, 1.0)
+            if self._base is not None:
+                a = (a + self._base(state).to(a.dtype) / self._u_max).clamp(-1.0, 1.0)
+            self._u = a * self._u_max
         return self._u

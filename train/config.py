@@ -83,6 +83,14 @@ class EnvSection(_Strict):
 
 
 class PolicySection(_Strict):
+    """Network and action parametrisation.
+
+    ``residual``: the policy's action is added to a heuristic's (``greedy``, ``screen``), both in
+    units of u_max and the sum clipped to the box: residual policy learning. The untrained policy
+    (near-zero output) then already acts like the heuristic, and RL learns the correction.
+    """
+
+    residual: str | None = None
     net_arch: list[PosInt] = [128, 128]
     activation: Literal["tanh", "relu"] = "tanh"
     log_std_init: Annotated[float, BeforeValidator(_num)] | None = None

@@ -34,7 +34,7 @@ from typing import Any
 
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
 from tqdm.auto import tqdm
 
 from agents.policy import PolicyController
@@ -165,7 +165,7 @@ class _Evaluate(BaseCallback):
                                 k_defenders=self.cfg.env.k_defenders, obs_clip=self.cfg.env.obs_clip,
                                 action_repeat=self.cfg.env.action_repeat,
                                 obs_rms=venv.obs_rms if venv is not None and venv.norm_obs else None,
-                                clip_obs=self.cfg.normalize.clip_obs)
+                                clip_obs=self.cfg.normalize.clip_obs, residual=self.cfg.policy.residual)
         e = self.cfg.eval
         res = evaluate_controller(ctrl, self.scenario, mode=e.mode, runs=e.episodes, seed=e.seed, layout_seed=e.layout_seed)
         out = summary(res, curves=False)
@@ -188,9 +188,52 @@ class _Evaluate(BaseCallback):
         return True
 
 
+# -- residual actions -------------------------------------------------------------------------------
+class ResidualVecEnv(VecEnvWrapper):
+    """Adds a heuristic's action to the policy's: ``a_env = clip(a_policy + u_base / u_max, -1, 1)``.
+
+    Wraps the batched :class:`~swarm_env.vec_env.HVUDefenseVecEnv` directly; the base
+    controller sees the simulator's state at the decision (exactly as
+    :class:`agents.policy.PolicyController` does at evaluation).
+    """
+
+    def __init__(self, venv, base: str) -> None:
+        super().__init__(venv)
+        from agents import resolve_controller
+
+        self.raw = venv
+        self.sim = venv.simulator
+        self.base = resolve_controller(base, self.sim.scenario)
+        self._u_max = self.sim.scenario.defender_max_accel
+
+    def base_actions(self):
+        u = self.base(self.sim.state) / self._u_max
+        return u.reshape(self.num_envs, -1).to(torch.float32).numpy()
+
+    def reset(self):
+        obs = self.venv.reset()
+        if hasattr(self.base, "reset"):
+            self.base.reset(self.sim)
+        return obs
+
+    def step_async(self, actions):
+        import numpy as np
+
+        a = np.asarray(actions, dtype=np.float32)
+        if not np.isfinite(a).all():  # let the environment name the slot
+            self.venv.step_async(a)
+            return
+        self.venv.step_async(np.clip(a + self.base_actions(), -1.0, 1.0))
+
+    def step_wait(self):
+        return self.venv.step_wait()
+
+
 # -- model ------------------------------------------------------------------------------------------
 def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
     venv = make_vec_env(n_envs=cfg.n_envs, layout=cfg.layout, seed=cfg.seed, **cfg.env_kwargs())
+    if cfg.policy.residual:
+        venv = ResidualVecEnv(venv, cfg.policy.residual)
     venv = VecMonitor(venv)
     gamma = cfg.algo_kwargs.get("gamma", 0.99)
     if norm_from is not None:
@@ -238,8 +281,11 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
 
     p = cfg.pretrain
     assert p is not None
-    raw = venv.unwrapped if hasattr(venv, "unwrapped") else venv
+    raw = venv
+    residual = None
     while hasattr(raw, "venv"):
+        if isinstance(raw, ResidualVecEnv):
+            residual = raw
         raw = raw.venv
     sim = raw.simulator
     expert = resolve_controller(p.controller, sim.scenario)
@@ -252,6 +298,8 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
         st = sim.state
         a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
         act = a.reshape(venv.num_envs, -1).numpy()
+        if residual is not None:  # the policy's part of the expert's action
+            act = act - residual.base_actions()
         if raw.layout == "shared":
             keep = st.defender_alive.reshape(-1).numpy() if sim.mode in ("P0", "P3") else slice(None)
             xs.append(obs[keep])

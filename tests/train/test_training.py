@@ -135,3 +135,30 @@ def test_behaviour_cloning_warm_start_imitates_the_heuristic(tmp_path):
     assert info["samples"] > 0
     assert info["final_mse"] < 0.5 * info["initial_mse"]
     assert res["timesteps"] == TINY["total_timesteps"]
+
+
+def test_residual_policy_adds_the_heuristic_action():
+    import numpy as np
+    from gymnasium import spaces
+
+    from agents.heuristics import GreedyPursuit
+    from swarm_env import Simulator, load_scenario
+    from swarm_env.observations import ObservationSpec
+
+    sc = load_scenario("small_20v5", attacker_distance=12.0)
+    spec = ObservationSpec.from_scenario(sc, 8, 4, 10.0)
+
+    class ZeroModel:  # an untrained policy's near-zero output, exactly zero here
+        observation_space = spaces.Box(-1, 1, (spec.obs_dim,))
+
+        def predict(self, obs, deterministic=True):
+            return np.full((len(obs), 3), 0.25, dtype=np.float32), None
+
+    sim = Simulator(sc, 3, seed=0)
+    st = sim.reset()
+    ctrl = PolicyController(ZeroModel(), residual="greedy")
+    ctrl.reset(sim)
+    base = GreedyPursuit()
+    base.reset(sim)
+    want = (0.25 + base(st) / sc.defender_max_accel).clamp(-1, 1) * sc.defender_max_accel
+    assert torch.allclose(ctrl(st), want)
