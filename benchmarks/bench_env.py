@@ -15,6 +15,10 @@ Measured, all in the same process (so on the same machine load):
   learning defenders (M) and as our simulated bodies (N + M); all its agents learn, so its
   agent-steps/s = env-steps/s x agents. One mpe2 env step is one physics step.
 * ``HVUDefenseVecEnv`` (shared-policy layout) at B = 256: agent-steps/s = B x M / step time.
+* With ``--compile``: also the ParallelEnv and the VecEnv with ``compile=True`` (each decision one
+  ``torch.compile``'d function, :meth:`swarm_env.Simulator.step_many`), and their compile time
+  (the first decision's wall time; inductor keeps an on-disk cache, so a second run of the script
+  compiles faster: set ``TORCHINDUCTOR_CACHE_DIR`` to an empty folder for a cold compile).
 
 Torch runs single-threaded by default (``--threads``): at B = 1 extra threads only add overhead.
 """
@@ -45,10 +49,17 @@ def _timeit(step, min_time: float, min_iters: int) -> tuple[float, int]:
     return (time.perf_counter() - t0) / n, n
 
 
-def bench_parallel(scenario: str, min_time: float) -> dict:
+def _first_call(step) -> float:
+    """Wall time of the first call of ``step`` (for compile=True: the compilation)."""
+    t0 = time.perf_counter()
+    step()
+    return time.perf_counter() - t0
+
+
+def bench_parallel(scenario: str, min_time: float, compile: bool = False) -> dict:
     from swarm_env.hvu_defense_v0 import parallel_env
 
-    env = parallel_env(scenario=scenario, mode="P2")
+    env = parallel_env(scenario=scenario, mode="P2", compile=compile)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     m = len(env.possible_agents)
@@ -58,9 +69,13 @@ def bench_parallel(scenario: str, min_time: float) -> dict:
             env.reset()
         env.step({a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents})
 
+    first = _first_call(step)
     sec, n = _timeit(step, min_time, 5)
-    return {"env": f"ParallelEnv {scenario}", "agents": m, "env_steps_per_s": 1 / sec, "agent_steps_per_s": m / sec,
-            "physics_steps_per_env_step": env.config.action_repeat, "iters": n}
+    row = {"env": f"ParallelEnv {scenario}" + (" compile" if compile else ""), "agents": m, "env_steps_per_s": 1 / sec,
+           "agent_steps_per_s": m / sec, "physics_steps_per_env_step": env.config.action_repeat, "iters": n}
+    if compile:
+        row["compile_s"] = first
+    return row
 
 
 def bench_mpe(n_agents: int, min_time: float) -> dict | None:
@@ -86,10 +101,10 @@ def bench_mpe(n_agents: int, min_time: float) -> dict | None:
             "agent_steps_per_s": n_agents / sec, "physics_steps_per_env_step": 1, "iters": n}
 
 
-def bench_vec(scenario: str, n_envs: int, min_time: float) -> dict:
+def bench_vec(scenario: str, n_envs: int, min_time: float, compile: bool = False) -> dict:
     from swarm_env.vec_env import HVUDefenseVecEnv
 
-    venv = HVUDefenseVecEnv(n_envs, layout="shared", scenario=scenario, mode="P2")
+    venv = HVUDefenseVecEnv(n_envs, layout="shared", scenario=scenario, mode="P2", compile=compile)
     venv.seed(0)
     venv.reset()
     rng = np.random.default_rng(0)
@@ -98,10 +113,14 @@ def bench_vec(scenario: str, n_envs: int, min_time: float) -> dict:
     def step():
         venv.step(acts)
 
+    first = _first_call(step)
     sec, n = _timeit(step, min_time, 3)
-    return {"env": f"VecEnv {scenario} B={n_envs}", "agents": venv.num_envs, "env_steps_per_s": 1 / sec,
-            "agent_steps_per_s": venv.num_envs / sec, "physics_steps_per_env_step": venv.config.action_repeat,
-            "iters": n}
+    row = {"env": f"VecEnv {scenario} B={n_envs}" + (" compile" if compile else ""), "agents": venv.num_envs,
+           "env_steps_per_s": 1 / sec, "agent_steps_per_s": venv.num_envs / sec,
+           "physics_steps_per_env_step": venv.config.action_repeat, "iters": n}
+    if compile:
+        row["compile_s"] = first
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-time", type=float, default=3.0, help="seconds per measurement")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--vec-envs", type=int, default=256)
+    p.add_argument("--compile", action="store_true",
+                   help="also measure the ParallelEnv and VecEnv with compile=True (and their compile times)")
+    p.add_argument("--scenarios", nargs="+", default=["small_20v5", "paper_100v25"])
     p.add_argument("--json", default=None, help="also write the rows as JSON here")
     args = p.parse_args(argv)
 
@@ -118,10 +140,14 @@ def main(argv: list[str] | None = None) -> int:
     from swarm_env import load_scenario
 
     rows = []
-    for sc_name in ("small_20v5", "paper_100v25"):
+    for sc_name in args.scenarios:
         sc = load_scenario(sc_name)
         ours = bench_parallel(sc_name, args.min_time)
         rows.append(ours)
+        comp = bench_parallel(sc_name, args.min_time, compile=True) if args.compile else None
+        if comp is not None:
+            comp["speedup_vs_eager"] = comp["agent_steps_per_s"] / ours["agent_steps_per_s"]
+            rows.append(comp)
         for n in sorted({sc.n_defenders, sc.n_attackers + sc.n_defenders}):
             r = bench_mpe(n, args.min_time)
             if r is None:
@@ -130,20 +156,31 @@ def main(argv: list[str] | None = None) -> int:
                 break
             r["compare_to"] = ours["env"]
             r["ours_per_agent_step_speedup"] = ours["agent_steps_per_s"] / r["agent_steps_per_s"]
+            if comp is not None:
+                r["compiled_per_agent_step_speedup"] = comp["agent_steps_per_s"] / r["agent_steps_per_s"]
             rows.append(r)
         vec = bench_vec(sc_name, args.vec_envs, args.min_time)
         vec["speedup_per_agent_step_vs_parallel"] = vec["agent_steps_per_s"] / ours["agent_steps_per_s"]
         rows.append(vec)
+        if args.compile:
+            cvec = bench_vec(sc_name, args.vec_envs, args.min_time, compile=True)
+            cvec["speedup_vs_eager"] = cvec["agent_steps_per_s"] / vec["agent_steps_per_s"]
+            rows.append(cvec)
 
     print(f"torch {torch.__version__}, {args.threads} thread(s); ParallelEnv/VecEnv mode P2; env step = one decision")
     print(f"| {'environment':<44} | {'agents':>6} | {'env-steps/s':>11} | {'agent-steps/s':>13} | note |")
     print(f"|{'-' * 46}|{'-' * 8}|{'-' * 13}|{'-' * 15}|------|")
     for r in rows:
-        note = ""
+        notes = []
         if "ours_per_agent_step_speedup" in r:
-            note = f"ours / this per agent-step: {r['ours_per_agent_step_speedup']:.2f}x"
+            notes.append(f"ours / this per agent-step: {r['ours_per_agent_step_speedup']:.2f}x eager")
+            if "compiled_per_agent_step_speedup" in r:
+                notes[-1] += f", {r['compiled_per_agent_step_speedup']:.2f}x compiled"
         if "speedup_per_agent_step_vs_parallel" in r:
-            note = f"{r['speedup_per_agent_step_vs_parallel']:.1f}x the ParallelEnv per agent-step"
+            notes.append(f"{r['speedup_per_agent_step_vs_parallel']:.1f}x the ParallelEnv per agent-step")
+        if "speedup_vs_eager" in r:
+            notes.append(f"{r['speedup_vs_eager']:.2f}x eager; first decision (compile) {r['compile_s']:.1f} s")
+        note = "; ".join(notes)
         print(f"| {r['env']:<44} | {r['agents']:>6} | {r['env_steps_per_s']:>11.1f} | {r['agent_steps_per_s']:>13.0f} | {note} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")

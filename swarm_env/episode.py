@@ -46,6 +46,7 @@ class EnvConfig:
     max_cycles: int | None = None
     device: str = "cpu"
     dtype: torch.dtype = torch.float32
+    compile: bool = False
 
     @property
     def mode(self) -> str:
@@ -70,7 +71,7 @@ class EnvConfig:
 
 ENV_OPTIONS = (
     "scenario", "mode", "action_repeat", "k_attackers", "k_defenders", "shaping_attackers",
-    "shaping_defenders", "max_cycles", "obs_clip", "device", "dtype",
+    "shaping_defenders", "max_cycles", "obs_clip", "device", "dtype", "compile",
 )
 
 
@@ -86,6 +87,7 @@ def make_config(
     obs_clip: float = 10.0,
     device: str = "cpu",
     dtype: torch.dtype = torch.float32,
+    compile: bool = False,
     **overrides: Any,
 ) -> EnvConfig:
     """Resolve the keyword arguments every face accepts.
@@ -100,6 +102,11 @@ def make_config(
         max_cycles: truncate after this many decisions (default: at t_final only).
         obs_clip: scaled positions and velocities are clipped to +-obs_clip.
         device, dtype: of the simulator.
+        compile: run each decision (``action_repeat`` physics steps) as one ``torch.compile``'d
+            function (:meth:`Simulator.step_many` with ``compiled=True``): several times faster
+            per decision at small batches once compiled, the same results to float rounding;
+            the first decision compiles (tens of seconds on CPU). Default False (eager). Falls
+            back to eager with a warning when compilation fails or ``SWARM_NO_COMPILE`` is set.
         **overrides: any :class:`Scenario` field (``t_final=5``, ``n_attackers=10``, ...).
 
     Raises:
@@ -124,9 +131,11 @@ def make_config(
     for name, w in (("shaping_attackers", shaping_attackers), ("shaping_defenders", shaping_defenders)):
         if isinstance(w, bool) or not isinstance(w, (int, float)) or w != w or abs(w) == float("inf"):
             raise ValueError(f"{name} must be a finite number, got {w!r}")
+    if not isinstance(compile, bool):
+        raise ValueError(f"compile must be True or False, got {compile!r}")
     obs = ObservationSpec.from_scenario(sc, k_attackers=k_attackers, k_defenders=k_defenders, clip=obs_clip)
     return EnvConfig(sc, action_repeat, obs, float(shaping_attackers), float(shaping_defenders), max_cycles,
-                     str(device), dtype)
+                     str(device), dtype, bool(compile))
 
 
 @dataclass(frozen=True)
@@ -235,8 +244,7 @@ class EngagementCore:
         active_before = self.active(before)
         u = a.to(dtype=self.sim.dtype, device=self.sim.device).clamp(-1.0, 1.0) * self.u_max
         u = u * active_before[..., None].to(u.dtype)
-        for _ in range(n):
-            self.sim.step(u)
+        self.sim.step_many(u, n, compiled=self.config.compile)  # eager: exactly n sim.step(u)
         after = self.sim.state
         self.decisions += 1
         terminated = self.terminal(after)

@@ -87,7 +87,7 @@ Arguments
 ---------
 ``parallel_env(scenario="small_20v5", mode=None, render_mode=None, action_repeat=None,
 k_attackers=8, k_defenders=4, shaping_attackers=0.0, shaping_defenders=0.0, max_cycles=None,
-obs_clip=10.0, device="cpu", dtype=torch.float32, **overrides)``
+obs_clip=10.0, device="cpu", dtype=torch.float32, compile=False, **overrides)``
 
 * ``scenario``: name (``small_20v5``, ``paper_100v25``, ``paper_50v50``), YAML path, mapping or Scenario.
 * ``mode``: "P0" ... "P3" (default the scenario's).
@@ -96,6 +96,13 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, **overrides)``
 * ``k_attackers``, ``k_defenders``: observation sizes.
 * ``shaping_attackers``, ``shaping_defenders``: reward weights.
 * ``max_cycles``: truncate after this many decisions.
+* ``obs_clip``: scaled positions and velocities are clipped to +-obs_clip.
+* ``device``, ``dtype``: of the simulator (torch device, float32 or float64).
+* ``compile``: run each decision's ``action_repeat`` physics steps as one ``torch.compile``'d
+  function (``Simulator.step_many(compiled=True)``): the same results to float rounding and
+  several times faster per step at B = 1 after the first decision, which compiles (tens of
+  seconds on CPU, once per process and configuration). Default False. Falls back to eager with a
+  warning if compilation fails or the environment variable ``SWARM_NO_COMPILE`` is set.
 * ``**overrides``: any Scenario field (``t_final=5``, ``n_attackers=10``, ...); an unknown keyword
   raises ``TypeError`` naming it.
 

@@ -35,17 +35,24 @@ Readings of MODEL.md taken here (also in the README):
 from __future__ import annotations
 
 import math
+import os
+import time
+import types
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
 
 import torch
 
-from . import rng
+from . import physics, rng
 from .neighbors import NeighborLists
 from .physics import Evaluation, Params, evaluate, resolve_interaction, saturate
 from .scenario import Scenario, load_scenario
 
-__all__ = ["Controller", "Rollout", "SimState", "Simulator", "initial_layout"]
+__all__ = [
+    "Controller", "Rollout", "SimState", "Simulator", "decision_compile_seconds", "initial_layout",
+    "reset_compiled_decisions",
+]
 
 Controller = Callable[["SimState"], torch.Tensor]
 """Anything that maps the batched state to defender accelerations (B, M, 3).
@@ -166,6 +173,8 @@ class Simulator:
         # pair path (scenario.interaction; "auto" by N + M): "all_pairs" or "neighbor"
         self.interaction = resolve_interaction(sc.interaction, sc.n_attackers + sc.n_defenders)
         self._neighbors = NeighborLists(sc.neighbor_skin) if self.interaction == "neighbor" else None
+        # step_many(compiled=None) default: the compiled decision function (see step_many)
+        self.compile_step_many = False
 
     # -- seeding ------------------------------------------------------------------------------
     def _set_keys(self, seed: int | Sequence[int], ids: torch.Tensor) -> None:
@@ -456,6 +465,64 @@ class Simulator:
             v_next = torch.where(att_alive[..., None], v_next, 0.0)
         return replace(nxt, attacker_vel=v_next), ev_next
 
+    # -- many steps with a held control (one decision) ----------------------------------------
+    def step_many(self, u=None, n: int = 1, *, compiled: bool | None = None) -> SimState:
+        """Advance every engagement by ``n`` physics steps with the same accelerations ``u``.
+
+        The same result as ``n`` calls of :meth:`step` with ``u`` (one decision of an
+        environment). Eager (the default), it is exactly that loop. With ``compiled=True`` the
+        ``n`` steps run as one ``torch.compile``'d function (``fullgraph=True, dynamic=False``,
+        the steps unrolled, the all-pairs kernel on the whole batch), which removes the Python and
+        dispatcher overhead that dominates small batches; it agrees with the eager loop to float
+        rounding (about 1e-6 relative in float32 over a decision). One compilation per (scenario
+        constants, mode, n, batch shape, dtype, device), shared by every simulator of the process
+        (:func:`decision_compile_seconds` sums their first-call times). The compiled path needs
+        the all-pairs interaction (the neighbour path runs eagerly) and falls back to eager with
+        one warning when ``torch.compile`` fails or the environment variable
+        ``SWARM_NO_COMPILE`` is set.
+
+        Args:
+            u: (B, M, 3) defender accelerations, clipped componentwise to +-u_max; None is zero.
+            n: physics steps (a positive int).
+            compiled: run the compiled function; None uses ``self.compile_step_many`` (False
+                unless set).
+
+        Raises:
+            RuntimeError: before reset, or when an engagement would run past t_final (checked
+                before any step: the state is left untouched).
+            ValueError: bad ``n``, or wrong shape, NaN or infinite ``u``; the state is left untouched.
+        """
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive int (physics steps), got {n!r}")
+        st = self.state
+        if bool((st.step >= self.n_steps).any()):
+            done = (st.step >= self.n_steps).nonzero().flatten().tolist()
+            raise RuntimeError(
+                f"engagement(s) {done[:10]} already reached t_final = {self.scenario.t_final}; "
+                "reset them (reset() or reset(env_ids=...)) before stepping again"
+            )
+        over = st.step + n > self.n_steps
+        if bool(over.any()):
+            ids = over.nonzero().flatten().tolist()
+            left = int((self.n_steps - st.step[over]).min())
+            raise RuntimeError(
+                f"step_many(n={n}) would run engagement(s) {ids[:10]} past t_final = {self.scenario.t_final} "
+                f"(only {left} step(s) remain); take fewer steps or reset them first"
+            )
+        if u is not None:
+            u = self._check_input("u", u, (self.batch_size, self.n_defenders, 3))
+        use = self.compile_step_many if compiled is None else bool(compiled)
+        if use and self.interaction == "all_pairs":
+            out = _compiled_decision(self, st, self._eval, u, n)
+            if out is not None:
+                self._state, self._eval = out
+                return self._state
+        ev = self._eval
+        for _ in range(n):
+            st, ev = self._advance(st, ev, u, None, None)
+        self._state, self._eval = st, ev
+        return self._state
+
     # -- rollout ------------------------------------------------------------------------------
     def rollout(
         self,
@@ -563,3 +630,99 @@ def _scatter(old, ids: torch.Tensor, new):
         a = getattr(old, f.name)
         out[f.name] = a.index_copy(0, ids, getattr(new, f.name).to(a.dtype))
     return type(old)(**out)
+
+
+# -- the compiled decision (Simulator.step_many(compiled=True)) --------------------------------
+_STATE_FIELDS = tuple(f.name for f in fields(SimState))
+_EVAL_FIELDS = ("force", "log_att", "log_def", "log_hvu")
+# one compiled function per key (see _decision_key); "failed" disables compilation for the process
+_decisions: dict = {"fns": {}, "seen": set(), "seconds": 0.0, "failed": None}
+
+
+def decision_compile_seconds() -> float:
+    """Wall time of the first call of every compiled decision function (compilation included), this process."""
+    return _decisions["seconds"]
+
+
+def reset_compiled_decisions() -> None:
+    """Forget the compiled decision functions and any failure (the next compiled call compiles again)."""
+    _decisions.update(fns={}, seen=set(), seconds=0.0, failed=None)
+
+
+class _PureStepper:
+    """Stand-in for a :class:`Simulator` inside the compiled decision.
+
+    It runs the simulator's own ``_advance`` and ``_weights`` (one source of the step's math), with
+    the engagement keys and episode counters as explicit tensors and the all-pairs kernel on the
+    whole batch (no Python chunk loop: inductor fuses the passes, so chunking for cache buys nothing).
+    """
+
+    _advance = Simulator._advance
+    _weights = Simulator._weights
+
+    def __init__(self, params: Params, mode: str, dtype: torch.dtype, n_attackers: int, n_defenders: int,
+                 keys: torch.Tensor, episode: torch.Tensor) -> None:
+        self.params, self.mode, self.dtype = params, mode, dtype
+        self.n_attackers, self.n_defenders = n_attackers, n_defenders
+        self._keys, self._episode = keys, episode
+
+    def _evaluate(self, st: SimState) -> Evaluation:
+        ca, cd, ea, ed = self._weights(st)
+        return physics._evaluate(self.params, st.attacker_pos, st.defender_pos, st.hvu_pos, ca, cd, ea, ed)
+
+
+def _decision_function(params: Params, mode: str, dtype: torch.dtype, n_attackers: int, n_defenders: int, n: int):
+    """The pure function (u, keys, episode, *state tensors, *evaluation tensors) -> new tensors, n steps."""
+    n_state = len(_STATE_FIELDS)
+
+    def decision(u, keys, episode, *tensors):
+        st = SimState(*tensors[:n_state])
+        ev = Evaluation(*tensors[n_state:])
+        sim = _PureStepper(params, mode, dtype, n_attackers, n_defenders, keys, episode)
+        for _ in range(n):  # unrolled by the tracer
+            st, ev = sim._advance(st, ev, u, None, None)
+        return tuple(getattr(st, f) for f in _STATE_FIELDS) + tuple(getattr(ev, f) for f in _EVAL_FIELDS)
+
+    # a code object of its own per key: dynamo caches compilations per code object (with a
+    # recompile limit), and every key here is a separate specialisation
+    tag = f"_decision_{mode}_{n}_{len(_decisions['fns'])}"
+    code = decision.__code__.replace(co_name=tag, co_qualname=tag)
+    return types.FunctionType(code, decision.__globals__, tag, decision.__defaults__, decision.__closure__)
+
+
+def _decision_fallback(reason: str) -> None:
+    _decisions["failed"] = reason
+    warnings.warn(f"torch.compile of the decision step (Simulator.step_many) is unavailable ({reason}); "
+                  "running it eagerly", RuntimeWarning, stacklevel=4)
+
+
+def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Tensor | None,
+                       n: int) -> tuple[SimState, Evaluation] | None:
+    """n steps by the compiled function; None means: run them eagerly (compilation unavailable)."""
+    if _decisions["failed"] is not None:
+        return None
+    if not hasattr(torch, "compile") or os.environ.get("SWARM_NO_COMPILE"):
+        _decision_fallback("torch.compile missing" if not hasattr(torch, "compile") else "SWARM_NO_COMPILE is set")
+        return None
+    if u is None:
+        u = torch.zeros_like(st.defender_pos)
+    tensors = (*(getattr(st, f) for f in _STATE_FIELDS), *(getattr(ev, f) for f in _EVAL_FIELDS))
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (u, *tensors))
+    key = (sim.params, sim.mode, n, tuple(st.attacker_pos.shape), sim.n_defenders, sim.dtype, sim.device, grad)
+    fn = _decisions["fns"].get(key)
+    t0 = time.perf_counter()
+    try:
+        if fn is None:
+            fn = torch.compile(_decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers, sim.n_defenders, n),
+                               fullgraph=True, dynamic=False)
+            _decisions["fns"][key] = fn
+        out = fn(u, sim._keys, sim._episode, *tensors)
+    except Exception as exc:  # any tracing or backend failure means: run eagerly
+        msg = str(exc).splitlines()[0] if str(exc) else ""
+        _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
+        return None
+    if key not in _decisions["seen"]:
+        _decisions["seen"].add(key)
+        _decisions["seconds"] += time.perf_counter() - t0
+    k = len(_STATE_FIELDS)
+    return SimState(*out[:k]), Evaluation(*out[k:])

@@ -1,0 +1,250 @@
+"""Simulator.step_many: n physics steps with a held control, eager (exact) and compiled (to rounding).
+
+The compiled checks compile one decision function each (about 5-25 s on a loaded 2-core CPU, less
+with a warm inductor cache); the default run compiles a single key (P0, float32, B = 1, n = 3),
+shared by the simulator and the environment test. The other modes and float64 are marked slow.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import fields
+
+import numpy as np
+import pytest
+import torch
+
+from swarm_env import MODES, Simulator, load_scenario, simulator
+from swarm_env.hvu_defense_v0 import parallel_env
+
+D64 = torch.float64
+N_SUB = 3
+# a close, hot engagement: attrition (and P0 removals) from the first steps
+HOT = dict(attacker_distance=4.0, attacker_spread=6.0, defender_radius=3.0, lambda_a=1.0, lambda_d=1.0, t_final=3.0)
+
+
+def _hot(mode: str, **kw):
+    return load_scenario("small_20v5", mode=mode, **{**HOT, **kw})
+
+
+def _controls(k: int, b: int, dtype, seed: int = 0) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [(torch.rand(b, 5, 3, generator=g, dtype=dtype) * 2 - 1) * 2.0 for _ in range(k)]
+
+
+def _assert_close(a, b, rtol: float, exact_flags: bool = True) -> None:
+    """Every float field within rtol of its field's scale; bool and int fields identical."""
+    for f in fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if not x.is_floating_point():
+            assert torch.equal(x, y), f.name
+            continue
+        fin = torch.isfinite(x)
+        assert torch.equal(fin, torch.isfinite(y)), f.name
+        assert torch.equal(x[~fin], y[~fin]), f.name
+        if fin.any():
+            scale = x[fin].abs().max().clamp(min=1.0)
+            err = (x[fin] - y[fin]).abs().max()
+            assert err <= rtol * scale, f"{f.name}: max error {float(err):.3g} (scale {float(scale):.3g})"
+
+
+def _assert_equal(a, b) -> None:
+    for f in fields(a):
+        assert torch.equal(getattr(a, f.name), getattr(b, f.name)), f.name
+
+
+# -- eager: exactly n step() calls -----------------------------------------------------------------
+@pytest.mark.parametrize("mode", MODES)
+def test_eager_step_many_equals_n_steps_exactly(mode):
+    sc = _hot(mode)
+    ref, got = (Simulator(sc, batch_size=3, seed=11, dtype=D64) for _ in range(2))
+    ref.reset()
+    got.reset()
+    for u in _controls(sc.n_steps // N_SUB, 3, D64):
+        for _ in range(N_SUB):
+            ref.step(u)
+        got.step_many(u, N_SUB)
+        _assert_equal(ref.state, got.state)
+        for f in ("force", "log_att", "log_def", "log_hvu"):
+            assert torch.equal(getattr(ref._eval, f), getattr(got._eval, f))
+    if mode in ("P0", "P3"):  # attrition really removed agents
+        assert not ref.state.attacker_alive.all()
+    assert bool(got.done.all())
+
+
+def test_step_many_u_none_is_zero_and_n_one_is_step():
+    sc = _hot("P2")
+    a, b = (Simulator(sc, 2, seed=1, dtype=D64) for _ in range(2))
+    a.reset()
+    b.reset()
+    a.step_many(None, 4)
+    for _ in range(4):
+        b.step(torch.zeros(2, 5, 3, dtype=D64))
+    _assert_equal(a.state, b.state)
+    u = _controls(1, 2, D64)[0]
+    a.step_many(u, 1)
+    b.step(u)
+    _assert_equal(a.state, b.state)
+
+
+def test_step_many_contracts_leave_the_state_untouched():
+    sc = _hot("P0")
+    sim = Simulator(sc, 2, seed=2)
+    with pytest.raises(RuntimeError, match="reset"):
+        sim.step_many(None, 2)
+    sim.reset()
+    st = sim.state
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="positive int"):
+            sim.step_many(None, bad)
+    with pytest.raises(ValueError, match="expected shape"):
+        sim.step_many(torch.zeros(2, 4, 3), 2)
+    u = torch.zeros(2, 5, 3)
+    u[1, 3, 0] = float("nan")
+    with pytest.raises(ValueError, match="defender 3 of engagement 1"):
+        sim.step_many(u, 2, compiled=True)  # validated before anything is compiled or run
+    with pytest.raises(RuntimeError, match="past t_final"):
+        sim.step_many(None, sc.n_steps + 1)
+    assert sim.state is st
+    sim.step_many(None, sc.n_steps)  # exactly to t_final is fine
+    done = sim.state
+    with pytest.raises(RuntimeError, match="already reached t_final"):
+        sim.step_many(None, 1)
+    assert sim.state is done
+
+
+def test_neighbor_path_runs_eagerly_when_compiled_is_asked(monkeypatch):
+    def broken(*args, **kwargs):
+        raise AssertionError("torch.compile must not be called for the neighbour path")
+
+    monkeypatch.setattr(torch, "compile", broken)
+    sc = _hot("P2", interaction="neighbor")
+    a, b = (Simulator(sc, 1, seed=4, dtype=D64) for _ in range(2))
+    a.reset()
+    b.reset()
+    u = _controls(1, 1, D64)[0]
+    a.step_many(u, N_SUB, compiled=True)
+    for _ in range(N_SUB):
+        b.step(u)
+    _assert_equal(a.state, b.state)
+
+
+# -- fallback ----------------------------------------------------------------------------------------
+@pytest.fixture
+def fresh_decisions():
+    simulator.reset_compiled_decisions()
+    yield
+    simulator.reset_compiled_decisions()
+
+
+def test_failed_compilation_warns_once_and_runs_eagerly(monkeypatch, fresh_decisions):
+    def broken(*args, **kwargs):
+        def fn(*a, **k):
+            raise RuntimeError("no C++ compiler (simulated)")
+        return fn
+
+    monkeypatch.setattr(torch, "compile", broken)
+    sc = _hot("P0")
+    ref, got = (Simulator(sc, 2, seed=5) for _ in range(2))
+    ref.reset()
+    got.reset()
+    controls = _controls(4, 2, torch.float32)
+    with pytest.warns(RuntimeWarning, match="running it eagerly"):
+        got.step_many(controls[0], N_SUB, compiled=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once only
+        for u in controls[1:]:
+            got.step_many(u, N_SUB, compiled=True)
+    for u in controls:
+        ref.step_many(u, N_SUB)
+    _assert_equal(ref.state, got.state)  # bit-identical: it is the eager loop
+    assert "no C++ compiler" in simulator._decisions["failed"]
+
+
+def test_environment_switch_disables_compiled_decisions(monkeypatch, fresh_decisions):
+    monkeypatch.setenv("SWARM_NO_COMPILE", "1")
+    sc = _hot("P2")
+    ref, got = (Simulator(sc, 1, seed=6) for _ in range(2))
+    ref.reset()
+    got.reset()
+    u = _controls(1, 1, torch.float32)[0]
+    with pytest.warns(RuntimeWarning, match="SWARM_NO_COMPILE"):
+        got.step_many(u, N_SUB, compiled=True)
+    ref.step_many(u, N_SUB)
+    _assert_equal(ref.state, got.state)
+
+
+def test_env_compile_option_is_plumbed_and_off_by_default():
+    assert parallel_env().config.compile is False
+    assert parallel_env(compile=True).config.compile is True
+    with pytest.raises(ValueError, match="compile"):
+        parallel_env(compile="yes")
+
+
+# -- compiled: equal to eager to rounding ----------------------------------------------------------------
+def _compiled_matches_eager(mode: str, dtype, rtol: float, b: int = 1) -> None:
+    sc = _hot(mode)
+    ref, got = (Simulator(sc, b, seed=[21 + i for i in range(b)], dtype=dtype) for _ in range(2))
+    ref.reset()
+    got.reset()
+    for u in _controls(sc.n_steps // N_SUB, b, dtype, seed=1):
+        for _ in range(N_SUB):
+            ref.step(u)
+        got.step_many(u, N_SUB, compiled=True)
+        _assert_close(ref.state, got.state, rtol)
+        _assert_close(ref._eval, got._eval, rtol)
+    assert simulator._decisions["failed"] is None, simulator._decisions["failed"]
+    assert simulator.decision_compile_seconds() > 0
+    if mode in ("P0", "P3"):
+        assert not ref.state.attacker_alive.all()  # removals happened and agreed exactly
+    # the compiled function is cached: a second simulator reuses it
+    keys = len(simulator._decisions["fns"])
+    other = Simulator(sc, b, seed=3, dtype=dtype)
+    other.reset()
+    other.step_many(None, N_SUB, compiled=True)
+    assert len(simulator._decisions["fns"]) == keys
+
+
+def test_compiled_step_many_matches_eager_p0_float32():
+    _compiled_matches_eager("P0", torch.float32, 1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["P1", "P2", "P3"])
+def test_compiled_step_many_matches_eager_float32(mode):
+    _compiled_matches_eager(mode, torch.float32, 1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", MODES)
+def test_compiled_step_many_matches_eager_float64_batched(mode):
+    _compiled_matches_eager(mode, D64, 1e-10, b=3)
+
+
+# -- environments ------------------------------------------------------------------------------------------
+def _run_env(compile: bool, decisions: int = 12) -> list:
+    env = parallel_env(mode="P0", action_repeat=N_SUB, compile=compile, **HOT)
+    obs, _ = env.reset(seed=9)
+    rng = np.random.default_rng(0)
+    out = [obs]
+    for _ in range(decisions):
+        if not env.agents:
+            break
+        actions = {a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents}
+        out.append(env.step(actions))
+    return out, env.simulator.state
+
+
+def test_parallel_env_compile_matches_eager():
+    (ref, ref_st), (got, got_st) = _run_env(False), _run_env(True)
+    assert len(ref) == len(got)
+    for r, g in zip(ref[1:], got[1:]):
+        obs_r, rew_r, term_r, trunc_r, info_r = r
+        obs_g, rew_g, term_g, trunc_g, info_g = g
+        assert obs_r.keys() == obs_g.keys() and term_r == term_g and trunc_r == trunc_g
+        for a in obs_r:
+            np.testing.assert_allclose(obs_g[a], obs_r[a], rtol=1e-5, atol=1e-5)
+            assert rew_g[a] == pytest.approx(rew_r[a], abs=1e-6)
+            assert info_g[a]["attackers_alive"] == info_r[a]["attackers_alive"]
+    _assert_close(ref_st, got_st, 1e-5)
+    assert not ref_st.attacker_alive.all()
