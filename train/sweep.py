@@ -803,11 +803,18 @@ def _retry_or_fail(job: dict[str, Any], attempts: dict[str, int], max_retries: i
         queue.appendleft(job)
 
 
+_SHIP_EXCLUDES = (".git", ".venv", "runs", "docs", "**/__pycache__", "*.png", "*.npz", "*.zip", ".pytest_cache",
+                  ".ruff_cache")
+
+
 def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None], address: str | None = None,
             workers: int | None = None, max_retries: int = 2, log: Callable[[str], None] = print) -> None:
     """Ray core tasks, one per job (``num_cpus=1``, ``max_retries``: Ray re-runs a task whose
-    worker died). ``ray.init(address=...)`` joins a running cluster; without an address a local
-    Ray starts with ``workers`` CPUs (default ``os.cpu_count()``) and is shut down at the end.
+    worker died). ``ray.init(address=...)`` joins a running cluster (this checkout is shipped to
+    it as the runtime_env ``working_dir``; the nodes need the dependencies, e.g. the same
+    venv); without an address a local Ray starts with ``workers`` CPUs (default
+    ``os.cpu_count()``) and is shut down at the end. All tasks are submitted at once; Ray
+    runs as many as the cluster has CPUs and ``ray.wait`` hands back each row as it finishes.
     """
     try:
         import ray
@@ -815,15 +822,18 @@ def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None]
         raise ValueError("the ray backend needs Ray: pip install 'swarm-engage[ray]' (or pip install 'ray>=2.9')") from None
     started = False
     if not ray.is_initialized():
-        here = str(Path(__file__).resolve().parent.parent)
-        paths = [here, *[p for p in sys.path if p and Path(p).is_dir()]]
-        env = {"PYTHONPATH": os.pathsep.join(dict.fromkeys(paths))}
-        kwargs: dict[str, Any] = dict(include_dashboard=False, logging_level="WARNING", log_to_driver=True,
-                                      runtime_env={"env_vars": env})
+        here = Path(__file__).resolve().parent.parent
+        kwargs: dict[str, Any] = dict(logging_level="WARNING", log_to_driver=True)
         if address:
+            # other nodes: ship this checkout's code (the nodes need the dependencies installed)
+            kwargs["runtime_env"] = {"working_dir": str(here), "excludes": list(_SHIP_EXCLUDES)}
             ray.init(address=address, **kwargs)
         else:
-            ray.init(num_cpus=workers or os.cpu_count() or 1, object_store_memory=256 * 2**20, **kwargs)
+            # a local Ray: workers see the driver's import path (e.g. test modules for python jobs)
+            paths = [str(here), *[p for p in sys.path if p and Path(p).is_dir()]]
+            kwargs["runtime_env"] = {"env_vars": {"PYTHONPATH": os.pathsep.join(dict.fromkeys(paths))}}
+            ray.init(num_cpus=workers or os.cpu_count() or 1, object_store_memory=256 * 2**20,
+                     include_dashboard=False, **kwargs)
         started = True
     try:
         log(f"  ray: {ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster")
