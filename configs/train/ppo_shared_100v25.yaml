@@ -5,13 +5,14 @@ scenario: paper_100v25
 layout: shared
 algo: ppo
 algo_kwargs:
-  learning_rate: 3e-4
+  learning_rate: 1e-4
   n_steps: 32              # 32 x 400 = 12,800 samples per update
   batch_size: 1600
   n_epochs: 5
   gamma: 0.99
   gae_lambda: 0.95
 policy:
+  residual: greedy        # residual policy learning: action = greedy pursuit + policy (see README)
   net_arch: [128, 128]
   activation: tanh
   log_std_init: -2.0      # small exploration noise: random accelerations scatter defenders away from the fight
@@ -23,6 +24,5 @@ total_timesteps: 2e6
 seed: 0
 normalize: {obs: false, reward: false}   # observations are built at order one; VecNormalize blows up near-constant Q features
 eval: {freq: 4e5, episodes: 100, mode: P0, layout_seed: 0}
-pretrain: {controller: greedy, decisions: 240, epochs: 20}   # behaviour cloning warm start: without it the reward is exactly 0
 checkpoint: {freq: 2e5, keep: 3}
 torch_threads: 1   # robust on a loaded 2-core machine (intra-op threads stall when a core is busy)

@@ -5,7 +5,7 @@ scenario: small_20v5
 layout: shared
 algo: ppo
 algo_kwargs:
-  learning_rate: 3e-4
+  learning_rate: 1e-4
   n_steps: 32              # decisions per slot per rollout: 32 x 64 engagements x 5 defenders = 10,240 samples
   batch_size: 1024
   n_epochs: 5
@@ -14,6 +14,7 @@ algo_kwargs:
   clip_range: 0.2
   ent_coef: 0.0
 policy:
+  residual: greedy        # residual policy learning: action = greedy pursuit + policy (see README)
   net_arch: [128, 128]
   activation: tanh
   log_std_init: -2.0      # small exploration noise: random accelerations scatter defenders away from the fight
@@ -27,6 +28,5 @@ total_timesteps: 1.5e6
 seed: 0
 normalize: {obs: false, reward: false}   # observations are built at order one; VecNormalize blows up near-constant Q features
 eval: {freq: 2.5e5, episodes: 100, mode: P0, layout_seed: 0}
-pretrain: {controller: greedy, decisions: 240, epochs: 20}   # behaviour cloning warm start: without it the reward is exactly 0
 checkpoint: {freq: 1e5, keep: 3}
 torch_threads: 1   # robust on a loaded 2-core machine (intra-op threads stall when a core is busy)

@@ -13,6 +13,7 @@ algo_kwargs:
   gamma: 0.99
   tau: 0.01
 policy:
+  residual: greedy        # residual policy learning: action = greedy pursuit + policy (see README)
   net_arch: [128, 128]
   activation: relu
 env:
@@ -23,6 +24,5 @@ total_timesteps: 4e5
 seed: 0
 normalize: {obs: false, reward: false}   # observations are built at order one; VecNormalize blows up near-constant Q features
 eval: {freq: 1e5, episodes: 100, mode: P0, layout_seed: 0}
-pretrain: {controller: greedy, decisions: 240, epochs: 20}   # behaviour cloning warm start: without it the reward is exactly 0
 checkpoint: {freq: 1e5, keep: 2}
 torch_threads: 1   # robust on a loaded 2-core machine (intra-op threads stall when a core is busy)
