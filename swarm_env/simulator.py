@@ -495,14 +495,14 @@ class Simulator:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive int (physics steps), got {n!r}")
         st = self.state
-        if bool((st.step >= self.n_steps).any()):
-            done = (st.step >= self.n_steps).nonzero().flatten().tolist()
-            raise RuntimeError(
-                f"engagement(s) {done[:10]} already reached t_final = {self.scenario.t_final}; "
-                "reset them (reset() or reset(env_ids=...)) before stepping again"
-            )
-        over = st.step + n > self.n_steps
-        if bool(over.any()):
+        over = st.step > self.n_steps - n
+        if bool(over.any()):  # one check (a device sync) on the fast path
+            if bool((st.step >= self.n_steps).any()):
+                done = (st.step >= self.n_steps).nonzero().flatten().tolist()
+                raise RuntimeError(
+                    f"engagement(s) {done[:10]} already reached t_final = {self.scenario.t_final}; "
+                    "reset them (reset() or reset(env_ids=...)) before stepping again"
+                )
             ids = over.nonzero().flatten().tolist()
             left = int((self.n_steps - st.step[over]).min())
             raise RuntimeError(
@@ -636,7 +636,7 @@ def _scatter(old, ids: torch.Tensor, new):
 _STATE_FIELDS = tuple(f.name for f in fields(SimState))
 _EVAL_FIELDS = ("force", "log_att", "log_def", "log_hvu")
 # one compiled function per key (see _decision_key); "failed" disables compilation for the process
-_decisions: dict = {"fns": {}, "seen": set(), "seconds": 0.0, "failed": None}
+_decisions: dict = {"fns": {}, "seconds": 0.0, "failed": None}
 
 
 def decision_compile_seconds() -> float:
@@ -646,7 +646,7 @@ def decision_compile_seconds() -> float:
 
 def reset_compiled_decisions() -> None:
     """Forget the compiled decision functions and any failure (the next compiled call compiles again)."""
-    _decisions.update(fns={}, seen=set(), seconds=0.0, failed=None)
+    _decisions.update(fns={}, seconds=0.0, failed=None)
 
 
 class _PureStepper:
@@ -709,20 +709,33 @@ def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Te
     tensors = (*(getattr(st, f) for f in _STATE_FIELDS), *(getattr(ev, f) for f in _EVAL_FIELDS))
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (u, *tensors))
     key = (sim.params, sim.mode, n, tuple(st.attacker_pos.shape), sim.n_defenders, sim.dtype, sim.device, grad)
+    args = (u, sim._keys, sim._episode, *tensors)
     fn = _decisions["fns"].get(key)
-    t0 = time.perf_counter()
-    try:
-        if fn is None:
+    if fn is not None:
+        try:
+            out = fn(*args)
+        except Exception as exc:  # a recompilation (new guards) that failed: run eagerly
+            msg = str(exc).splitlines()[0] if str(exc) else ""
+            _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
+            return None
+    else:
+        # inductor's C++ wrapper (no Python per kernel launch: the point at small batches) for
+        # inference; its default Python wrapper where gradients are needed or the C++ one fails
+        t0 = time.perf_counter()
+        tries = ([{"cpp_wrapper": True}] if not grad and sim.device.type == "cpu" else []) + [None]
+        for i, options in enumerate(tries):
             fn = torch.compile(_decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers, sim.n_defenders, n),
-                               fullgraph=True, dynamic=False)
-            _decisions["fns"][key] = fn
-        out = fn(u, sim._keys, sim._episode, *tensors)
-    except Exception as exc:  # any tracing or backend failure means: run eagerly
-        msg = str(exc).splitlines()[0] if str(exc) else ""
-        _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
-        return None
-    if key not in _decisions["seen"]:
-        _decisions["seen"].add(key)
+                               fullgraph=True, dynamic=False, options=options)
+            try:
+                out = fn(*args)
+                break
+            except Exception as exc:  # any tracing or backend failure: the next try, at last eager
+                if i + 1 < len(tries):
+                    continue
+                msg = str(exc).splitlines()[0] if str(exc) else ""
+                _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
+                return None
+        _decisions["fns"][key] = fn
         _decisions["seconds"] += time.perf_counter() - t0
     k = len(_STATE_FIELDS)
     return SimState(*out[:k]), Evaluation(*out[k:])

@@ -161,6 +161,39 @@ def test_failed_compilation_warns_once_and_runs_eagerly(monkeypatch, fresh_decis
     assert "no C++ compiler" in simulator._decisions["failed"]
 
 
+def test_cpp_wrapper_failure_retries_default_options(monkeypatch, fresh_decisions):
+    """A failing C++-wrapper build is retried with inductor's default options, without a warning.
+
+    The stand-in compiler returns the pure decision function itself for the retry, so this also
+    checks that function (uncompiled) against the eager loop, bit for bit, in every mode.
+    """
+    calls = []
+
+    def fake_compile(fn, **kwargs):
+        calls.append(kwargs.get("options"))
+        if kwargs.get("options"):
+            def broken(*a, **k):
+                raise RuntimeError("C++ wrapper build failed (simulated)")
+            return broken
+        assert kwargs == {"fullgraph": True, "dynamic": False, "options": None}
+        return fn
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    for mode in MODES:
+        sc = _hot(mode)
+        ref, got = (Simulator(sc, 2, seed=8) for _ in range(2))
+        ref.reset()
+        got.reset()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            for u in _controls(6, 2, torch.float32):
+                got.step_many(u, N_SUB, compiled=True)
+                ref.step_many(u, N_SUB)
+                _assert_equal(ref.state, got.state)
+    assert calls == [{"cpp_wrapper": True}, None] * len(MODES)  # one key per mode, cached after
+    assert simulator._decisions["failed"] is None
+
+
 def test_environment_switch_disables_compiled_decisions(monkeypatch, fresh_decisions):
     monkeypatch.setenv("SWARM_NO_COMPILE", "1")
     sc = _hot("P2")
