@@ -281,3 +281,25 @@ def test_parallel_env_compile_matches_eager():
             assert info_g[a]["attackers_alive"] == info_r[a]["attackers_alive"]
     _assert_close(ref_st, got_st, 1e-5)
     assert not ref_st.attacker_alive.all()
+
+
+@pytest.mark.slow
+def test_vec_env_compile_matches_eager_across_auto_resets():
+    from swarm_env.vec_env import HVUDefenseVecEnv
+
+    outs = []
+    for compile in (False, True):
+        venv = HVUDefenseVecEnv(4, layout="shared", mode="P0", action_repeat=N_SUB, compile=compile, **HOT)
+        venv.seed(5)
+        rows = [venv.reset()]
+        rng = np.random.default_rng(1)
+        for _ in range(25):  # 20 decisions to t_final: crosses the automatic resets
+            obs, rew, done, _ = venv.step(rng.uniform(-1, 1, (venv.num_envs, 3)).astype(np.float32))
+            rows.append((obs, rew, done))
+        outs.append(rows)
+    ref, got = outs
+    np.testing.assert_allclose(got[0], ref[0])
+    for (o_r, r_r, d_r), (o_g, r_g, d_g) in zip(ref[1:], got[1:]):
+        np.testing.assert_array_equal(d_g, d_r)
+        np.testing.assert_allclose(r_g, r_r, atol=1e-6)
+        np.testing.assert_allclose(o_g, o_r, rtol=1e-5, atol=1e-5)
