@@ -253,18 +253,13 @@ def _kernel(z: torch.Tensor) -> torch.Tensor:
     return torch.erfc(z.clamp(max=_ERFC_CAP.get(z.dtype, 8.0)))
 
 
-def _below(r2: torch.Tensor, bound: float) -> torch.Tensor:
-    """Float 0/1 mask of ``r2 < bound`` (a float ``out=`` comparison: bool masks are slow on CPU)."""
-    out = torch.empty_like(r2, requires_grad=False)
-    return torch.lt(r2.detach(), bound, out=out)
-
-
 def _pair_weights(r2: torch.Tensor, r_min_sq: float, cutoff_sq: float, r_zero: float) -> torch.Tensor:
     """(r_zero / r^2 - 1 / r) / r for r^2 < cutoff_sq, else 0, with r clamped at r_min.
 
     This is g(r) / r without its alpha (folded into the weights by the caller).
     """
-    inv = r2.clamp(min=r_min_sq).rsqrt() * _below(r2, cutoff_sq)
+    # the cut-off as a threshold on 1/r (one fused pass; r >= cutoff gives inv = 0 and so w = 0)
+    inv = torch.nn.functional.threshold(r2.clamp(min=r_min_sq).rsqrt(), cutoff_sq**-0.5, 0.0)
     inv2 = inv * inv
     return torch.addcmul(-inv2, inv2, inv, value=r_zero)
 
