@@ -146,8 +146,10 @@ class Evaluation:
 
 
 def _chunk_size(n: int, m: int) -> int:
-    # keep one (chunk, N, N + M) float block around 1 MB so the elementwise passes run in cache
-    return max(1, (1 << 19) // max(1, n * (n + m)))
+    # keep one (chunk, N, N + M) float block around 4 MB (the L2 cache of the 2-core machine we
+    # measured; 2^18..2^21 elements were within noise, 2^22 and up 2x slower) so the elementwise
+    # passes run in cache
+    return max(1, (1 << 20) // max(1, n * (n + m)))
 
 
 INTERACTIONS = ("auto", "all_pairs", "neighbor")
