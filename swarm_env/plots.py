@@ -118,7 +118,7 @@ def plot_comparison(rows: list[dict], path: str | os.PathLike[str], title: str =
         m = np.array([r[key]["mean"] for r in rows])
         lo = np.array([r[key]["lo"] for r in rows])
         hi = np.array([r[key]["hi"] for r in rows])
-        ax.barh(y, m, xerr=np.stack([m - lo, hi - m]), color=[colours[i % len(colours)] for i in range(len(rows))],
+        ax.barh(y, m, xerr=np.clip(np.stack([m - lo, hi - m]), 0.0, None), color=[colours[i % len(colours)] for i in range(len(rows))],
                 capsize=3, alpha=0.85)
         ax.set_yticks(y, labels if ax is axes[0] else [""] * len(rows))
         ax.invert_yaxis()
