@@ -215,7 +215,7 @@ def test_env_compile_option_is_plumbed_and_off_by_default():
 
 
 # -- compiled: equal to eager to rounding ----------------------------------------------------------------
-def _compiled_matches_eager(mode: str, dtype, rtol: float, b: int = 1) -> None:
+def _check_compiled_matches_eager(mode: str, dtype, rtol: float, b: int = 1) -> None:
     sc = _hot(mode)
     ref, got = (Simulator(sc, b, seed=[21 + i for i in range(b)], dtype=dtype) for _ in range(2))
     ref.reset()
@@ -239,19 +239,19 @@ def _compiled_matches_eager(mode: str, dtype, rtol: float, b: int = 1) -> None:
 
 
 def test_compiled_step_many_matches_eager_p0_float32():
-    _compiled_matches_eager("P0", torch.float32, 1e-5)
+    _check_compiled_matches_eager("P0", torch.float32, 1e-5)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["P1", "P2", "P3"])
 def test_compiled_step_many_matches_eager_float32(mode):
-    _compiled_matches_eager(mode, torch.float32, 1e-5)
+    _check_compiled_matches_eager(mode, torch.float32, 1e-5)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", MODES)
 def test_compiled_step_many_matches_eager_float64_batched(mode):
-    _compiled_matches_eager(mode, D64, 1e-10, b=3)
+    _check_compiled_matches_eager(mode, D64, 1e-10, b=3)
 
 
 # -- environments ------------------------------------------------------------------------------------------
