@@ -104,6 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--backward-steps", type=int, default=20)
+    ap.add_argument("--compiled", action="store_true", help="also time the torch.compile'd all-pairs kernel (P2)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own, all cores)")
     ap.add_argument("--out", default="benchmarks/results/bench_sim.json")
     args = ap.parse_args(argv)
@@ -128,6 +129,18 @@ def main(argv: list[str] | None = None) -> dict:
                          "speedup_vs_numpy": b * np_step / t})
             r = rows[-1]
             print(f"{mode:<5} {b:>5} {'forward':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} {r['speedup_vs_numpy']:>9.1f}")
+        if args.compiled:  # the same kernel through torch.compile (scenario field compile_kernel)
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                t = bench_forward(sc.replace(compile_kernel=True), "P2", b, args.repeats, dtype)
+            rows.append({"mode": "P2", "batch": b, "pass": "fwd-jit", "seconds_per_step": t,
+                         "engagement_steps_per_s": b / t, "agent_steps_per_s": b * agents / t,
+                         "speedup_vs_numpy": b * np_step / t})
+            r = rows[-1]
+            print(f"{'P2':<5} {b:>5} {'fwd-jit':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} "
+                  f"{r['speedup_vs_numpy']:>9.1f}   (torch.compile of the all-pairs kernel)")
         steps = args.backward_steps if b < 1024 else max(5, args.backward_steps // 2)
         f, fb = bench_backward(sc, b, max(1, args.repeats - 1), dtype, steps)
         rows.append({"mode": "P2", "batch": b, "pass": "fwd+bwd", "seconds_per_step": fb,

@@ -255,15 +255,22 @@ def _kernel(z: torch.Tensor) -> torch.Tensor:
     return torch.erfc(z.clamp(max=_ERFC_CAP.get(z.dtype, 8.0)))
 
 
-def _pair_weights(r2: torch.Tensor, r_min_sq: float, cutoff_sq: float, r_zero: float) -> torch.Tensor:
-    """(r_zero / r^2 - 1 / r) / r for r^2 < cutoff_sq, else 0, with r clamped at r_min.
+def _neg_pair_weights(r2: torch.Tensor, r_min_sq: float, cutoff_sq: float, r_zero: float) -> torch.Tensor:
+    """-(r_zero / r^2 - 1 / r) / r for r^2 < cutoff_sq, else 0, with r clamped at r_min.
 
-    This is g(r) / r without its alpha (folded into the weights by the caller).
+    Minus g(r) / r without its alpha: the sign is folded into the caller's weights (-alpha c),
+    which saves a full pass over the pair matrix (negation is exact, so the forces are the same
+    to the last bit).
     """
     # the cut-off as a threshold on 1/r (one fused pass; r >= cutoff gives inv = 0 and so w = 0)
     inv = torch.nn.functional.threshold(r2.clamp(min=r_min_sq).rsqrt(), cutoff_sq**-0.5, 0.0)
     inv2 = inv * inv
-    return torch.addcmul(-inv2, inv2, inv, value=r_zero)
+    return torch.addcmul(inv2, inv2, inv, value=-r_zero)
+
+
+def _pair_weights(r2: torch.Tensor, r_min_sq: float, cutoff_sq: float, r_zero: float) -> torch.Tensor:
+    """(r_zero / r^2 - 1 / r) / r for r^2 < cutoff_sq, else 0: g(r) / r without its alpha."""
+    return _neg_pair_weights(r2, r_min_sq, cutoff_sq, r_zero).neg_()
 
 
 def _evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
@@ -277,8 +284,8 @@ def _evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
     # x_i sum_j w_ij c_j - sum_j w_ij c_j x_j comes from one bmm against [c x, c]
     r2 = torch.baddbmm(sq[:, :, None] + sq[:, None, :], xc, xc.transpose(1, 2), alpha=-2.0)
     r2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # j = i: excluded by the cut-off, inv = 0
-    w = _pair_weights(r2, p.r_min_sq, p.d1_sq, p.d0)
-    ca = (p.alpha_i * c_att)[..., None]
+    w = _neg_pair_weights(r2, p.r_min_sq, p.d1_sq, p.d0)
+    ca = (-p.alpha_i * c_att)[..., None]
     agg = torch.bmm(w, torch.cat([xc * ca, ca], -1))
     force = xc * agg[..., 3:] - agg[..., :3]
 
@@ -294,8 +301,8 @@ def _evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
     # attacker-defender pairs: repulsion (herding) and both damage rates
     ss = (sc * sc).sum(-1)
     r2 = torch.baddbmm(sq[:, :, None] + ss[:, None, :], xc, sc.transpose(1, 2), alpha=-2.0).clamp(min=0.0)
-    w = _pair_weights(r2, p.r_min_sq, p.s0_sq, p.s0)
-    cd = (p.alpha_d * c_def)[..., None]
+    w = _neg_pair_weights(r2, p.r_min_sq, p.s0_sq, p.s0)
+    cd = (-p.alpha_d * c_def)[..., None]
     agg = torch.bmm(w, torch.cat([sc * cd, cd], -1))
     force = force + xc * agg[..., 3:] - agg[..., :3]
     log_att = torch.log1p(_kernel(r2 * p.kernel_d) * (-(p.lambda_d * p.dt) * e_def)[:, None, :]).sum(-1)
