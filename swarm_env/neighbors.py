@@ -220,6 +220,13 @@ class NeighborLists:
         self._key = None
         self._ref: tuple[torch.Tensor, torch.Tensor] | None = None
         self._lists = None
+        self._subs: dict[int, NeighborLists] = {}
+
+    def sub(self, i: int) -> NeighborLists:
+        """The cache of engagement chunk ``i`` (large batches are evaluated in chunks)."""
+        if i not in self._subs:
+            self._subs[i] = NeighborLists(self.skin)
+        return self._subs[i]
 
     @torch.no_grad()
     def lists(self, x: torch.Tensor, s: torch.Tensor, r_aa: float, r_ad: float):

@@ -156,6 +156,7 @@ INTERACTIONS = ("auto", "all_pairs", "neighbor")
 # "auto" uses the neighbour path from this many agents (N + M) on; measured with
 # benchmarks/bench_scale.py on CPU, float32 (the two paths break even at a few hundred agents)
 NEIGHBOR_MIN_AGENTS = 600
+NEIGHBOR_CHUNK_AGENTS = 25_000
 
 
 def resolve_interaction(interaction: str, n_agents: int) -> str:
@@ -199,8 +200,21 @@ def evaluate(
     if path == "neighbor":
         from .neighbors import evaluate_neighbors
 
-        return evaluate_neighbors(p, x, s, h, c_att, c_def, e_att, e_def, kernel_tolerance=kernel_tolerance,
-                                  cache=neighbor_cache)
+        # engagements in chunks of about NEIGHBOR_CHUNK_AGENTS agents: the pair arrays of one chunk
+        # stay cache-sized, which keeps the cost per agent flat as B grows
+        step = max(1, NEIGHBOR_CHUNK_AGENTS // max(1, x.shape[1] + s.shape[1]))
+        b = x.shape[0]
+        if b <= step:
+            return evaluate_neighbors(p, x, s, h, c_att, c_def, e_att, e_def, kernel_tolerance=kernel_tolerance,
+                                      cache=neighbor_cache)
+        parts = [
+            evaluate_neighbors(p, x[i : i + step], s[i : i + step], h[i : i + step], c_att[i : i + step],
+                               c_def[i : i + step], e_att[i : i + step], e_def[i : i + step],
+                               kernel_tolerance=kernel_tolerance,
+                               cache=None if neighbor_cache is None else neighbor_cache.sub(i // step))
+            for i in range(0, b, step)
+        ]
+        return Evaluation(*(torch.cat(t) for t in zip(*((e.force, e.log_att, e.log_def, e.log_hvu) for e in parts))))
     if compile:
         from .compiled import compiled_all_pairs
 

@@ -290,3 +290,18 @@ def test_ten_thousand_attackers_and_2500_defenders_step_in_float32():
     with torch.no_grad():
         h = sim.rollout(n_steps=5)
     assert torch.isfinite(h.final.attacker_pos).all()
+
+
+def test_chunked_neighbour_batches_equal_one_chunk(monkeypatch):
+    """Large batches are evaluated in engagement chunks (each with its own Verlet cache)."""
+    from swarm_env import Simulator, load_scenario, physics
+
+    sc = load_scenario("small_20v5", interaction="neighbor", attacker_distance=6.0, defender_radius=3.0,
+                       lambda_a=0.5, lambda_d=0.5, t_final=2.0)
+    whole = Simulator(sc, 6, seed=3, dtype=torch.float64).rollout(reset=True).final
+    monkeypatch.setattr(physics, "NEIGHBOR_CHUNK_AGENTS", 50)  # 2 engagements of 25 agents per chunk
+    sim = Simulator(sc, 6, seed=3, dtype=torch.float64)
+    chunked = sim.rollout(reset=True).final
+    assert len(sim._neighbors._subs) == 3
+    torch.testing.assert_close(chunked.attacker_pos, whole.attacker_pos, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(chunked.attacker_q, whole.attacker_q, rtol=1e-10, atol=1e-12)
