@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from agents import resolve_controller
 from swarm_env import MODES, Simulator, initial_layout, load_scenario
 from swarm_env.plots import plot_survival
 from swarm_env.stats import mean_interval, survival_curves, wilson_interval
@@ -54,18 +55,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/simulate", help="output folder")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1: on a busy 2-core machine more threads stall)")
-
-
-def _resolve_controller(spec: str, scenario):
-    try:
-        from agents.registry import resolve_controller
-    except ImportError:  # before the controller registry exists, only the stationary one
-        from agents.base import StationaryController
-
-        if spec != "stationary":
-            raise ValueError(f"unknown controller {spec!r}: only 'stationary' is available") from None
-        return StationaryController()
-    return resolve_controller(spec, scenario)
 
 
 def simulate_mode(scenario, mode: str, runs: int, seed: int, layout, controller, dtype, progress=None) -> dict[str, Any]:
@@ -117,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     out = make_run_dir(args.out, {"command": "simulate", "scenario": scenario.to_dict(), **{
         k: v for k, v in vars(args).items() if k not in ("func",)}}, seed=args.seed)
     layout = initial_layout(scenario, args.layout_seed, dtype=dtype)
-    controller = _resolve_controller(args.controller, scenario)
+    controller = resolve_controller(args.controller, scenario)
     results, curves = {}, {}
     with tqdm(total=len(modes) * scenario.n_steps, desc=f"simulate {scenario.name}", unit="step", mininterval=0.5) as bar:
         for mode in modes:
