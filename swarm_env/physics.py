@@ -201,20 +201,13 @@ def evaluate(
         from .neighbors import evaluate_neighbors
 
         # engagements in chunks of about NEIGHBOR_CHUNK_AGENTS agents: the pair arrays of one chunk
-        # stay cache-sized, which keeps the cost per agent flat as B grows
+        # stay cache-sized, which keeps the cost per agent flat as B grows; one Verlet cache each
+        def one(k: int, *args: torch.Tensor) -> Evaluation:
+            cache = neighbor_cache if neighbor_cache is None or k < 0 else neighbor_cache.sub(k)
+            return evaluate_neighbors(p, *args, kernel_tolerance=kernel_tolerance, cache=cache)
+
         step = max(1, NEIGHBOR_CHUNK_AGENTS // max(1, x.shape[1] + s.shape[1]))
-        b = x.shape[0]
-        if b <= step:
-            return evaluate_neighbors(p, x, s, h, c_att, c_def, e_att, e_def, kernel_tolerance=kernel_tolerance,
-                                      cache=neighbor_cache)
-        parts = [
-            evaluate_neighbors(p, x[i : i + step], s[i : i + step], h[i : i + step], c_att[i : i + step],
-                               c_def[i : i + step], e_att[i : i + step], e_def[i : i + step],
-                               kernel_tolerance=kernel_tolerance,
-                               cache=None if neighbor_cache is None else neighbor_cache.sub(i // step))
-            for i in range(0, b, step)
-        ]
-        return Evaluation(*(torch.cat(t) for t in zip(*((e.force, e.log_att, e.log_def, e.log_hvu) for e in parts))))
+        return _in_chunks(one, step, x, s, h, c_att, c_def, e_att, e_def)
     if compile:
         from .compiled import compiled_all_pairs
 
@@ -244,17 +237,17 @@ def evaluate_all_pairs(
         c_att, c_def: (B, N), (B, M) force weights c of the interacting agents (mode rule).
         e_att, e_def: (B, N), (B, M) shooter weights e (mode rule).
     """
-    b, n, _ = x.shape
-    m = s.shape[1]
-    step = _chunk_size(n, m)
+    step = _chunk_size(x.shape[1], s.shape[1])
     fn = _evaluate if _kernel_fn is None else _kernel_fn
+    return _in_chunks(lambda k, *args: fn(p, *args), step, x, s, h, c_att, c_def, e_att, e_def)
+
+
+def _in_chunks(fn, step: int, *batched: torch.Tensor) -> Evaluation:
+    """``fn(k, *chunk)`` on engagement chunks of ``step`` (k = chunk index; -1: the whole batch), concatenated."""
+    b = batched[0].shape[0]
     if b <= step:
-        return fn(p, x, s, h, c_att, c_def, e_att, e_def)
-    parts = [
-        fn(p, x[i : i + step], s[i : i + step], h[i : i + step], c_att[i : i + step],
-                  c_def[i : i + step], e_att[i : i + step], e_def[i : i + step])
-        for i in range(0, b, step)
-    ]
+        return fn(-1, *batched)
+    parts = [fn(k, *(t[i : i + step] for t in batched)) for k, i in enumerate(range(0, b, step))]
     return Evaluation(*(torch.cat(t) for t in zip(*((e.force, e.log_att, e.log_def, e.log_hvu) for e in parts))))
 
 
