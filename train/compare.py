@@ -24,12 +24,11 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from swarm_env import load_scenario
 
-from .config import ConfigError, apply_overrides
+from .config import ConfigError, read_config
 from .runs import atomic_write_text, make_run_dir, write_json
 
 __all__ = ["CompareConfig", "load_compare_config", "run_comparison"]
@@ -79,18 +78,7 @@ class CompareConfig(BaseModel):
 
 
 def load_compare_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: list[str] | None = None) -> CompareConfig:
-    if isinstance(spec, dict):
-        data, source = spec, "mapping"
-    else:
-        path = Path(spec)
-        if not path.exists() and not path.suffix:
-            path = Path(__file__).resolve().parent.parent / "configs" / "experiments" / f"{spec}.yaml"
-        if not path.exists():
-            raise ConfigError(f"comparison config {str(spec)!r} not found")
-        data = yaml.safe_load(path.read_text()) or {}
-        data.setdefault("name", path.stem)
-        source = str(path)
-    data = apply_overrides(data, overrides)
+    data, source = read_config(spec, "experiments", "comparison", overrides, pattern="compare*.yaml")
     try:
         return CompareConfig(**data)
     except ValidationError as exc:

@@ -34,7 +34,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 
 from swarm_env import ScenarioError, load_scenario
 
-__all__ = ["ConfigError", "TrainConfig", "algo_class", "apply_overrides", "load_train_config"]
+__all__ = ["ConfigError", "TrainConfig", "algo_class", "apply_overrides", "load_train_config", "read_config"]
 
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 
@@ -238,17 +238,19 @@ def config_dir() -> Path:
     return Path(os.environ.get("SWARM_CONFIG_DIR", Path(__file__).resolve().parent.parent / "configs"))
 
 
-def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: list[str] | None = None) -> TrainConfig:
-    """Load ``configs/train/NAME.yaml`` (by name or path) or a dict, apply ``--set`` overrides, validate."""
+def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind: str,
+                overrides: list[str] | None = None, pattern: str = "*.yaml") -> tuple[dict[str, Any], str]:
+    """The mapping of a config given by name (``configs/SUBDIR/NAME.yaml``), path or dict, with
+    ``--set`` overrides applied, and a label of its source for error messages."""
     if isinstance(spec, dict):
         data, source = spec, "mapping"
     else:
         path = Path(spec)
         if not path.exists() and not path.suffix:
-            path = config_dir() / "train" / f"{spec}.yaml"
+            path = config_dir() / subdir / f"{spec}.yaml"
         if not path.exists():
-            known = sorted(p.stem for p in (config_dir() / "train").glob("*.yaml"))
-            raise ConfigError(f"training config {str(spec)!r} not found; give a path or one of {known}")
+            known = sorted(p.stem for p in (config_dir() / subdir).glob(pattern))
+            raise ConfigError(f"{kind} config {str(spec)!r} not found; give a path or one of {known}")
         try:
             data = yaml.safe_load(path.read_text()) or {}
         except yaml.YAMLError as exc:
@@ -257,7 +259,12 @@ def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: 
             raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
         data.setdefault("name", path.stem)
         source = str(path)
-    data = apply_overrides(data, overrides)
+    return apply_overrides(data, overrides), source
+
+
+def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: list[str] | None = None) -> TrainConfig:
+    """Load ``configs/train/NAME.yaml`` (by name or path) or a dict, apply ``--set`` overrides, validate."""
+    data, source = read_config(spec, "train", "training", overrides)
     try:
         return TrainConfig(**data)
     except ValidationError as exc:

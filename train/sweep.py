@@ -90,12 +90,11 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from swarm_env import Scenario, ScenarioError, load_scenario
 
-from .config import ConfigError, apply_overrides, config_dir
+from .config import ConfigError, read_config
 from .runs import make_run_dir
 
 __all__ = [
@@ -370,24 +369,7 @@ def load_sweep_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: 
         ConfigError: the message names the field (``grid.sigma_ratio``, ``points.2.lambda_d``,
             ``variants.1.optimize``, ``execution.workers`` ...).
     """
-    if isinstance(spec, dict):
-        data, source = copy.deepcopy(spec), "mapping"
-    else:
-        path = Path(spec)
-        if not path.exists() and not path.suffix:
-            path = config_dir() / "experiments" / f"{spec}.yaml"
-        if not path.exists():
-            known = sorted(p.stem for p in (config_dir() / "experiments").glob("sweep*.yaml"))
-            raise ConfigError(f"sweep config {str(spec)!r} not found; give a path or one of {known}")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML: {exc}") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping, got {type(data).__name__}")
-        data.setdefault("name", path.stem)
-        source = str(path)
-    data = apply_overrides(data, overrides)
+    data, source = read_config(spec, "experiments", "sweep", overrides, pattern="sweep*.yaml")
     try:
         return SweepConfig(**data)
     except ValidationError as exc:
