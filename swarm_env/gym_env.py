@@ -26,11 +26,12 @@ from gymnasium import spaces
 
 from .episode import EngagementCore, make_config, survivors
 from .observations import global_state
+from .render import EnvRendering
 
 __all__ = ["HVUDefenseGymEnv"]
 
 
-class HVUDefenseGymEnv(gym.Env):
+class HVUDefenseGymEnv(EnvRendering, gym.Env):
     """One centralised agent controlling every defender (see the module docstring)."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 2}
@@ -86,28 +87,8 @@ class HVUDefenseGymEnv(gym.Env):
             self.render()
         return self._obs(), float(res.reward[0]), terminated, truncated, survivors(self._core.state)
 
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
-            return None
-        if not self._core.started:
-            raise RuntimeError("render() before reset(): call reset() first")
-        from .render import HumanWindow, Renderer
-
-        if self._renderer is None:
-            self._renderer = Renderer(self.scenario)
-        frame = self._renderer(self._core.state)
-        if self.render_mode == "rgb_array":
-            return frame
-        if self._window is None:
-            self._window = HumanWindow("swarm_env/HVUDefense-v0")
-        self._window.show(frame)
-        return None
-
-    def close(self) -> None:
-        if self._window is not None:
-            self._window.close()
-            self._window = None
+    def _warn(self, msg: str) -> None:
+        gym.logger.warn(msg)
 
     @property
     def simulator(self):

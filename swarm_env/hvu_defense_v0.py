@@ -113,7 +113,6 @@ Version History
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import replace
 from typing import Any, ClassVar
 
@@ -125,6 +124,7 @@ from pettingzoo.utils import BaseWrapper, parallel_to_aec, wrappers
 
 from .episode import EngagementCore, make_config, survivors
 from .observations import defender_observations, global_state
+from .render import EnvRendering
 
 __all__ = ["CheckActionWrapper", "check_agent_action", "env", "parallel_env", "raw_env"]
 
@@ -142,7 +142,7 @@ def check_agent_action(agent: str, action: Any) -> np.ndarray:
     return a
 
 
-class raw_env(ParallelEnv):
+class raw_env(EnvRendering, ParallelEnv):
     """The native parallel environment (see the module docstring for the full description)."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "name": "hvu_defense_v0", "is_parallelizable": True,
@@ -254,29 +254,6 @@ class raw_env(ParallelEnv):
         if not self._core.started:
             raise RuntimeError("state() before reset(): call reset() first")
         return global_state(self._core.state, self.config.obs)[0].to(torch.float32).cpu().numpy().copy()
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            warnings.warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'", stacklevel=2)
-            return None
-        if not self._core.started:
-            raise RuntimeError("render() before reset(): call reset() first")
-        from .render import HumanWindow, Renderer
-
-        if self._renderer is None:
-            self._renderer = Renderer(self.scenario)
-        frame = self._renderer(self._core.state)
-        if self.render_mode == "rgb_array":
-            return frame
-        if self._window is None:
-            self._window = HumanWindow("swarm_env/HVUDefense-v0")
-        self._window.show(frame)
-        return None
-
-    def close(self) -> None:
-        if self._window is not None:
-            self._window.close()
-            self._window = None
 
     @property
     def simulator(self):

@@ -28,7 +28,7 @@ from PIL import Image, ImageDraw, ImageFont
 from .scenario import Scenario
 from .simulator import SimState
 
-__all__ = ["ATTACKER_RGB", "DEFENDER_RGB", "HumanWindow", "Renderer", "mp4_available", "write_animation"]
+__all__ = ["ATTACKER_RGB", "DEFENDER_RGB", "EnvRendering", "HumanWindow", "Renderer", "mp4_available", "write_animation"]
 
 ATTACKER_RGB = np.array([0.85, 0.1, 0.1])
 DEFENDER_RGB = np.array([0.0, 0.8, 0.85])
@@ -169,6 +169,41 @@ class HumanWindow:
             except Exception:  # already gone
                 pass
             self._root = None
+
+
+class EnvRendering:
+    """``render()`` and ``close()`` of the B = 1 environments (ParallelEnv, Gymnasium env).
+
+    The environment provides ``render_mode``, ``scenario`` and ``_core`` (an EngagementCore);
+    ``_warn`` is how it reports a call without a render mode.
+    """
+
+    _renderer: Renderer | None = None
+    _window: HumanWindow | None = None
+
+    def _warn(self, msg: str) -> None:
+        warnings.warn(msg, stacklevel=3)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            self._warn("render() called without a render_mode; pass render_mode='rgb_array' or 'human'")
+            return None
+        if not self._core.started:
+            raise RuntimeError("render() before reset(): call reset() first")
+        if self._renderer is None:
+            self._renderer = Renderer(self.scenario)
+        frame = self._renderer(self._core.state)
+        if self.render_mode == "rgb_array":
+            return frame
+        if self._window is None:
+            self._window = HumanWindow("swarm_env/HVUDefense-v0")
+        self._window.show(frame)
+        return None
+
+    def close(self) -> None:
+        if self._window is not None:
+            self._window.close()
+            self._window = None
 
 
 def mp4_available() -> bool:
