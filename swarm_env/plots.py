@@ -15,18 +15,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from .render import ATTACKER_RGB, DEFENDER_RGB, fade
 from .stats import SurvivalCurves
 
 __all__ = ["fade", "plot_comparison", "plot_survival", "plot_trajectories"]
-
-ATTACKER_RGB = np.array([0.85, 0.1, 0.1])
-DEFENDER_RGB = np.array([0.0, 0.8, 0.85])
-
-
-def fade(rgb: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Colour ``rgb`` scaled towards black as survival ``q`` (any shape) falls from 1 to 0."""
-    q = np.clip(np.asarray(q, dtype=float), 0.0, 1.0)
-    return q[..., None] * rgb
 
 
 def plot_survival(curves: Mapping[str, SurvivalCurves], path: str | os.PathLike[str], title: str = "") -> None:

@@ -28,7 +28,7 @@ from PIL import Image, ImageDraw, ImageFont
 from .scenario import Scenario
 from .simulator import SimState
 
-__all__ = ["ATTACKER_RGB", "DEFENDER_RGB", "EnvRendering", "HumanWindow", "Renderer", "mp4_available", "write_animation"]
+__all__ = ["ATTACKER_RGB", "DEFENDER_RGB", "EnvRendering", "HumanWindow", "Renderer", "fade", "mp4_available", "write_animation"]
 
 ATTACKER_RGB = np.array([0.85, 0.1, 0.1])
 DEFENDER_RGB = np.array([0.0, 0.8, 0.85])
@@ -37,10 +37,15 @@ _BACKGROUND = (250, 250, 250)
 _HEADER = 34
 
 
-def _fade(rgb: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """(K, 3) uint8 colours: ``rgb`` scaled towards black as q falls from 1 to 0 (as plots.fade)."""
+def fade(rgb: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Colour ``rgb`` (floats in [0, 1]) scaled towards black as survival ``q`` falls from 1 to 0."""
     q = np.clip(np.nan_to_num(np.asarray(q, dtype=np.float64)), 0.0, 1.0)
-    return np.round(255 * q[..., None] * rgb).astype(np.uint8)
+    return q[..., None] * rgb
+
+
+def _fade(rgb: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(K, 3) uint8 colours of :func:`fade`."""
+    return np.round(255 * fade(rgb, q)).astype(np.uint8)
 
 
 class Renderer:
