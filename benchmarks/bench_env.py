@@ -21,6 +21,8 @@ Measured, all in the same process (so on the same machine load):
   compiles faster: set ``TORCHINDUCTOR_CACHE_DIR`` to an empty folder for a cold compile).
 
 Torch runs single-threaded by default (``--threads``): at B = 1 extra threads only add overhead.
+``--vec-threads 2`` also measures the VecEnv with that many threads (the ratio is then printed
+both against the one-thread ParallelEnv: each face at its best setting on a quiet machine).
 """
 
 from __future__ import annotations
@@ -101,10 +103,22 @@ def bench_mpe(n_agents: int, min_time: float) -> dict | None:
             "agent_steps_per_s": n_agents / sec, "physics_steps_per_env_step": 1, "iters": n}
 
 
-def bench_vec(scenario: str, n_envs: int, min_time: float, compile: bool = False) -> dict:
+def bench_vec(scenario: str, n_envs: int, min_time: float, compile: bool = False, threads: int | None = None) -> dict:
+    import torch
+
     from swarm_env.vec_env import HVUDefenseVecEnv
 
-    venv = HVUDefenseVecEnv(n_envs, layout="shared", scenario=scenario, mode="P2", compile=compile)
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return _bench_vec(HVUDefenseVecEnv, scenario, n_envs, min_time, compile, torch.get_num_threads())
+    finally:
+        torch.set_num_threads(before)
+
+
+def _bench_vec(cls, scenario: str, n_envs: int, min_time: float, compile: bool, threads: int) -> dict:
+    venv = cls(n_envs, layout="shared", scenario=scenario, mode="P2", compile=compile)
     venv.seed(0)
     venv.reset()
     rng = np.random.default_rng(0)
@@ -115,7 +129,8 @@ def bench_vec(scenario: str, n_envs: int, min_time: float, compile: bool = False
 
     first = _first_call(step)
     sec, n = _timeit(step, min_time, 3)
-    row = {"env": f"VecEnv {scenario} B={n_envs}" + (" compile" if compile else ""), "agents": venv.num_envs,
+    row = {"env": f"VecEnv {scenario} B={n_envs}" + (" compile" if compile else "") + (f" {threads} threads" if threads > 1 else ""),
+           "agents": venv.num_envs, "threads": threads,
            "env_steps_per_s": 1 / sec, "agent_steps_per_s": venv.num_envs / sec,
            "physics_steps_per_env_step": venv.config.action_repeat, "iters": n}
     if compile:
@@ -128,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-time", type=float, default=3.0, help="seconds per measurement")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--vec-envs", type=int, default=256)
+    p.add_argument("--vec-threads", type=int, default=None,
+                   help="also measure the VecEnv with this many torch threads (e.g. 2, the cores of the machine)")
     p.add_argument("--compile", action="store_true",
                    help="also measure the ParallelEnv and VecEnv with compile=True (and their compile times)")
     p.add_argument("--scenarios", nargs="+", default=["small_20v5", "paper_100v25"])
@@ -162,9 +179,14 @@ def main(argv: list[str] | None = None) -> int:
         vec = bench_vec(sc_name, args.vec_envs, args.min_time)
         vec["speedup_per_agent_step_vs_parallel"] = vec["agent_steps_per_s"] / ours["agent_steps_per_s"]
         rows.append(vec)
+        if args.vec_threads and args.vec_threads != args.threads:
+            tvec = bench_vec(sc_name, args.vec_envs, args.min_time, threads=args.vec_threads)
+            tvec["speedup_per_agent_step_vs_parallel"] = tvec["agent_steps_per_s"] / ours["agent_steps_per_s"]
+            rows.append(tvec)
         if args.compile:
             cvec = bench_vec(sc_name, args.vec_envs, args.min_time, compile=True)
             cvec["speedup_vs_eager"] = cvec["agent_steps_per_s"] / vec["agent_steps_per_s"]
+            cvec["speedup_per_agent_step_vs_parallel_compiled"] = cvec["agent_steps_per_s"] / comp["agent_steps_per_s"]
             rows.append(cvec)
 
     print(f"torch {torch.__version__}, {args.threads} thread(s); ParallelEnv/VecEnv mode P2; env step = one decision")
@@ -180,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
             notes.append(f"{r['speedup_per_agent_step_vs_parallel']:.1f}x the ParallelEnv per agent-step")
         if "speedup_vs_eager" in r:
             notes.append(f"{r['speedup_vs_eager']:.2f}x eager; first decision (compile) {r['compile_s']:.1f} s")
+        if "speedup_per_agent_step_vs_parallel_compiled" in r:
+            notes.append(f"{r['speedup_per_agent_step_vs_parallel_compiled']:.1f}x the compiled ParallelEnv per agent-step")
         note = "; ".join(notes)
         print(f"| {r['env']:<44} | {r['agents']:>6} | {r['env_steps_per_s']:>11.1f} | {r['agent_steps_per_s']:>13.0f} | {note} |")
     if args.json:

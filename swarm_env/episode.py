@@ -25,11 +25,12 @@ from typing import Any
 
 import torch
 
-from .observations import ObservationSpec
+from .observations import ObservationSpec, defender_observations, global_state
 from .scenario import Scenario, load_scenario
 from .simulator import SimState, Simulator
 
-__all__ = ["DecisionResult", "EngagementCore", "EnvConfig", "make_config"]
+__all__ = ["SUMMARY_FIELDS", "DecisionResult", "EngagementCore", "EnvConfig", "Readout", "make_config", "summary",
+           "survivors"]
 
 DECISION_SECONDS = 0.5
 
@@ -138,6 +139,93 @@ def make_config(
                      str(device), dtype, bool(compile))
 
 
+SUMMARY_FIELDS = ("hvu_q", "hvu_alive", "attackers_alive", "defenders_alive", "attackers_q_sum", "defenders_q_sum", "t")
+"""Columns of :func:`summary` (the info every face reports)."""
+_SUMMARY_INT = ("attackers_alive", "defenders_alive")
+
+
+def summary(st: SimState) -> torch.Tensor:
+    """(B, 7) float64: HVU Q, HVU alive, attackers / defenders alive, their Q sums, t (:data:`SUMMARY_FIELDS`)."""
+    return torch.stack([
+        st.hvu_q.double(), st.hvu_alive.double(), st.attacker_alive.sum(-1).double(),
+        st.defender_alive.sum(-1).double(), st.attacker_q.double().sum(-1), st.defender_q.double().sum(-1),
+        st.t.double(),
+    ], dim=-1)
+
+
+def summary_dict(row: Sequence[float]) -> dict[str, Any]:
+    """One row of :func:`summary` as the info dict (Python numbers; flags bool, counts int)."""
+    out: dict[str, Any] = dict(zip(SUMMARY_FIELDS, (float(v) for v in row), strict=True))
+    out["hvu_alive"] = bool(out["hvu_alive"])
+    for k in _SUMMARY_INT:
+        out[k] = int(out[k])
+    return out
+
+
+def survivors(st: SimState) -> dict[str, Any]:
+    """Info of engagement 0 of ``st``: HVU Q and the survivors (Python numbers)."""
+    return summary_dict(summary(st)[0].tolist())
+
+
+def _active(mode: str, st: SimState) -> torch.Tensor:
+    """(B, M) defenders that act: P0 alive, P3 above the threshold, P1/P2 all."""
+    if mode in ("P0", "P3"):
+        return st.defender_alive
+    return torch.ones_like(st.defender_alive)
+
+
+def _terminal(mode: str, st: SimState) -> torch.Tensor:
+    """(B,) engagements in a terminal state (the module docstring's rules)."""
+    if mode == "P0":
+        return ~st.hvu_alive | ~st.attacker_alive.any(-1)
+    if mode == "P3":
+        return ~st.attacker_alive.any(-1)
+    return torch.zeros_like(st.hvu_alive)
+
+
+def _reward(before: SimState, after: SimState, shaping_attackers: float, shaping_defenders: float) -> torch.Tensor:
+    r = after.hvu_q.double() - before.hvu_q.double()
+    if shaping_attackers:
+        r = r + shaping_attackers * (before.attacker_q.double().sum(-1) - after.attacker_q.double().sum(-1))
+    if shaping_defenders:
+        r = r - shaping_defenders * (before.defender_q.double().sum(-1) - after.defender_q.double().sum(-1))
+    return r
+
+
+@dataclass(frozen=True)
+class Readout:
+    """What the episode rules and a face read off the states around a decision.
+
+    A pure, hashable function ``(before, after) -> (reward, terminated, active_after, summary,
+    observation)`` handed to :meth:`Simulator.decide`: with ``compile=True`` it runs inside the
+    compiled decision (one fused graph with the physics), eagerly it runs after the steps; the
+    same code either way. ``view`` picks the observation: "defenders" (per defender, (B, M,
+    obs_dim)), "global" (the global state, (B, state_dim)) or "none" (an empty tensor).
+    """
+
+    mode: str
+    shaping_attackers: float
+    shaping_defenders: float
+    obs: ObservationSpec
+    view: str = "defenders"
+
+    def observe(self, st: SimState) -> torch.Tensor:
+        if self.view == "defenders":
+            return defender_observations(st, self.obs).to(torch.float32)
+        if self.view == "global":
+            return global_state(st, self.obs).to(torch.float32)
+        return st.hvu_q.new_zeros(st.hvu_q.shape[0], 0, dtype=torch.float32)
+
+    def __call__(self, before: SimState, after: SimState) -> tuple[torch.Tensor, ...]:
+        return (
+            _reward(before, after, self.shaping_attackers, self.shaping_defenders),
+            _terminal(self.mode, after),
+            _active(self.mode, after),
+            summary(after),
+            self.observe(after),
+        )
+
+
 @dataclass(frozen=True)
 class DecisionResult:
     """Outcome of one decision for each of the B engagements (tensors, batch first).
@@ -150,6 +238,8 @@ class DecisionResult:
         active_before, active_after: (B, M) defenders that act (P0: alive, P3: above the
             threshold, P1/P2: all).
         died: (B, M) defenders that stopped being active during this decision.
+        summary: (B, 7) float64 :func:`summary` of ``after``.
+        observation: the readout's observation of ``after`` (float32; see :class:`Readout`).
     """
 
     before: SimState
@@ -160,6 +250,8 @@ class DecisionResult:
     active_before: torch.Tensor
     active_after: torch.Tensor
     died: torch.Tensor
+    summary: torch.Tensor
+    observation: torch.Tensor
 
     @property
     def ended(self) -> torch.Tensor:
@@ -177,6 +269,7 @@ class EngagementCore:
         self.u_max = float(config.scenario.defender_max_accel)
         self.decisions = torch.zeros(batch_size, dtype=torch.int64)
         self._started = False
+        self._readouts: dict[str, Readout] = {}
 
     @property
     def started(self) -> bool:
@@ -187,10 +280,17 @@ class EngagementCore:
         return self.sim.state
 
     def active(self, state: SimState | None = None) -> torch.Tensor:
-        st = self.sim.state if state is None else state
-        if self.mode in ("P0", "P3"):
-            return st.defender_alive
-        return torch.ones_like(st.defender_alive)
+        return _active(self.mode, self.sim.state if state is None else state)
+
+    def readout(self, view: str = "defenders") -> Readout:
+        """The :class:`Readout` of this configuration with observation ``view`` (cached)."""
+        r = self._readouts.get(view)
+        if r is None:
+            if view not in ("defenders", "global", "none"):
+                raise ValueError(f"view must be 'defenders', 'global' or 'none', got {view!r}")
+            cfg = self.config
+            r = self._readouts[view] = Readout(self.mode, cfg.shaping_attackers, cfg.shaping_defenders, cfg.obs, view)
+        return r
 
     def reset(self, seed: int | Sequence[int] | None = None, env_ids: torch.Tensor | None = None) -> SimState:
         st = self.sim.reset(seed, env_ids=env_ids)
@@ -203,76 +303,59 @@ class EngagementCore:
 
     def terminal(self, st: SimState) -> torch.Tensor:
         """(B,) engagements in a terminal state (the module docstring's rules)."""
-        if self.mode == "P0":
-            return ~st.hvu_alive | ~st.attacker_alive.any(-1)
-        if self.mode == "P3":
-            return ~st.attacker_alive.any(-1)
-        return torch.zeros_like(st.hvu_alive)
+        return _terminal(self.mode, st)
 
     def reward(self, before: SimState, after: SimState) -> torch.Tensor:
-        r = after.hvu_q.double() - before.hvu_q.double()
         cfg = self.config
-        if cfg.shaping_attackers:
-            r = r + cfg.shaping_attackers * (before.attacker_q.double().sum(-1) - after.attacker_q.double().sum(-1))
-        if cfg.shaping_defenders:
-            r = r - cfg.shaping_defenders * (before.defender_q.double().sum(-1) - after.defender_q.double().sum(-1))
-        return r
+        return _reward(before, after, cfg.shaping_attackers, cfg.shaping_defenders)
 
     def remaining_steps(self) -> torch.Tensor:
         return self.sim.n_steps - self.sim.state.step
 
-    def decide(self, a: torch.Tensor) -> DecisionResult:
+    def decide(self, a: torch.Tensor, view: str = "defenders") -> DecisionResult:
         """One decision for all engagements.
 
         Args:
             a: (B, M, 3) finite normalised actions (already validated by the face); clipped to
                 [-1, 1], scaled by u_max; ignored for inactive defenders.
+            view: the observation the result carries (see :class:`Readout`).
         """
         if not self._started:
             raise RuntimeError("step() before reset(): call reset() first")
         before = self.sim.state
-        rem = self.remaining_steps()
-        n_sub = torch.clamp(rem, max=self.config.action_repeat)
-        if bool((n_sub != n_sub[0]).any()):
-            raise RuntimeError(
-                "engagements of the batch need different numbers of physics steps in this decision "
-                f"({sorted(set(n_sub.tolist()))}); t_final must be a multiple of action_repeat * dt for a batch"
-            )
-        n = int(n_sub[0])
+        step = before.step
+        hi, lo = int(step.max()), int(step.min())
+        reach = self.sim.n_steps - hi  # steps left to the engagement nearest t_final
+        n = min(self.config.action_repeat, reach)
         if n <= 0:
             raise RuntimeError("the episode has ended (t_final reached): call reset() first")
+        if hi != lo and min(self.config.action_repeat, self.sim.n_steps - lo) != n:
+            raise RuntimeError(
+                "engagements of the batch need different numbers of physics steps in this decision; "
+                "t_final must be a multiple of action_repeat * dt for a batch"
+            )
         active_before = self.active(before)
         u = a.to(dtype=self.sim.dtype, device=self.sim.device).clamp(-1.0, 1.0) * self.u_max
-        u = u * active_before[..., None].to(u.dtype)
-        self.sim.step_many(u, n, compiled=self.config.compile)  # eager: exactly n sim.step(u)
-        after = self.sim.state
+        if self.mode in ("P0", "P3"):
+            u = u * active_before[..., None].to(u.dtype)
+        after, (reward, terminated, active_after, summ, obs) = self.sim.decide(
+            u, n, self.readout(view), compiled=self.config.compile)  # eager: exactly n sim.step(u)
         self.decisions += 1
-        terminated = self.terminal(after)
-        truncated = self.sim.done.cpu()
+        terminated = terminated.cpu()
+        truncated = after.step.cpu() >= self.sim.n_steps
         if self.config.max_cycles is not None:
             truncated = truncated | (self.decisions >= self.config.max_cycles)
-        truncated = truncated & ~terminated.cpu()
-        active_after = self.active(after)
+        truncated = truncated & ~terminated
+        active_before, active_after = active_before.cpu(), active_after.cpu()
         return DecisionResult(
             before=before,
             after=after,
-            reward=self.reward(before, after),
-            terminated=terminated.cpu(),
+            reward=reward.cpu(),
+            terminated=terminated,
             truncated=truncated,
-            active_before=active_before.cpu(),
-            active_after=active_after.cpu(),
-            died=(active_before & ~active_after).cpu(),
+            active_before=active_before,
+            active_after=active_after,
+            died=active_before & ~active_after,
+            summary=summ.cpu(),
+            observation=obs,
         )
-
-
-def survivors(st: SimState) -> dict[str, Any]:
-    """Info of engagement 0 of ``st``: HVU Q and the survivors (Python numbers)."""
-    return {
-        "hvu_q": float(st.hvu_q[0]),
-        "hvu_alive": bool(st.hvu_alive[0]),
-        "attackers_alive": int(st.attacker_alive[0].sum()),
-        "defenders_alive": int(st.defender_alive[0].sum()),
-        "attackers_q_sum": float(st.attacker_q[0].sum()),
-        "defenders_q_sum": float(st.defender_q[0].sum()),
-        "t": float(st.t[0]),
-    }

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from .episode import EngagementCore, make_config, survivors
+from .episode import EngagementCore, make_config, summary_dict, survivors
 from .observations import global_state
 from .render import EnvRendering
 
@@ -80,12 +80,13 @@ class HVUDefenseGymEnv(EnvRendering, gym.Env):
         if bad.any():
             k = int(np.flatnonzero(bad)[0]) // 3
             raise ValueError(f"action contains NaN or infinite values (defender_{k})")
-        res = self._core.decide(torch.from_numpy(a.reshape(1, m, 3)))
+        res = self._core.decide(torch.from_numpy(a.reshape(1, m, 3)), view="global")
         terminated, truncated = bool(res.terminated[0]), bool(res.truncated[0])
         self._over = terminated or truncated
         if self.render_mode == "human":
             self.render()
-        return self._obs(), float(res.reward[0]), terminated, truncated, survivors(self._core.state)
+        obs = res.observation[0].cpu().numpy().copy()
+        return obs, float(res.reward[0]), terminated, truncated, summary_dict(res.summary[0].tolist())
 
     def _warn(self, msg: str) -> None:
         gym.logger.warn(msg)

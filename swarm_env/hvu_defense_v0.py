@@ -122,7 +122,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseWrapper, parallel_to_aec, wrappers
 
-from .episode import EngagementCore, make_config, survivors
+from .episode import EngagementCore, make_config, summary, summary_dict
 from .observations import defender_observations, global_state
 from .render import EnvRendering
 
@@ -180,13 +180,31 @@ class raw_env(EnvRendering, ParallelEnv):
         return self.action_spaces[agent]
 
     # -- helpers ------------------------------------------------------------------------------
-    def _observations(self, agents: list[str]) -> dict[str, np.ndarray]:
-        obs = defender_observations(self._core.state, self.config.obs)[0].to(torch.float32).cpu().numpy()
-        return {a: obs[self._index[a]].copy() for a in agents}
+    def _observations(self, agents: list[str], obs: torch.Tensor | None = None) -> dict[str, np.ndarray]:
+        """Per-agent observations (fresh arrays); ``obs`` is the (1, M, obs_dim) readout when at hand."""
+        if obs is None:
+            obs = defender_observations(self._core.state, self.config.obs)
+        rows = obs[0].to(torch.float32).cpu().numpy().copy()  # one copy; the rows are views of it
+        return {a: rows[self._index[a]] for a in agents}
 
-    def _infos(self, agents: list[str]) -> dict[str, dict]:
-        info = survivors(self._core.state)
-        return {a: dict(info) for a in agents}
+    def _infos(self, agents: list[str], summ: torch.Tensor | None = None) -> dict[str, dict]:
+        row = (summary(self._core.state) if summ is None else summ)[0].tolist()
+        return {a: summary_dict(row) for a in agents}
+
+    def _actions(self, actions: dict[str, Any]) -> torch.Tensor:
+        """The (1, M, 3) float64 action tensor of the active agents; ValueError naming any bad one."""
+        u = np.zeros((1, len(self.possible_agents), 3), dtype=np.float64)
+        index = self._index
+        try:  # fast path: every action a numeric length-3 sequence
+            for a in self.agents:
+                u[0, index[a]] = actions[a]
+            ok = bool(np.isfinite(u).all())
+        except (TypeError, ValueError):
+            ok = False
+        if not ok or any(np.shape(actions[a]) != (3,) for a in self.agents):
+            for a in self.agents:  # find the first bad one and name it
+                u[0, index[a]] = check_agent_action(a, actions[a])
+        return torch.from_numpy(u)
 
     # -- API ----------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
@@ -227,21 +245,19 @@ class raw_env(EnvRendering, ParallelEnv):
                 if gone:
                     parts.append(f"agents no longer active {gone}")
             raise ValueError("; ".join(parts) + f" (active agents: {self.agents})")
-        u = np.zeros((1, len(self.possible_agents), 3), dtype=np.float64)
-        for a in self.agents:
-            u[0, self._index[a]] = check_agent_action(a, actions[a])
+        u = self._actions(actions)
         if self.max_cycles != self._core.config.max_cycles:  # set as an attribute (parallel_api_test does)
             self._core.config = replace(self._core.config, max_cycles=self.max_cycles)
-        res = self._core.decide(torch.from_numpy(u))
+        res = self._core.decide(u)
         acting = self.agents
-        obs = self._observations(acting)
+        obs = self._observations(acting, res.observation)
         reward = float(res.reward[0])
         rewards = dict.fromkeys(acting, reward)
         term_all, trunc_all = bool(res.terminated[0]), bool(res.truncated[0])
-        died = res.died[0]
-        terminations = {a: term_all or bool(died[self._index[a]]) for a in acting}
+        died = res.died[0].tolist()
+        terminations = {a: term_all or died[self._index[a]] for a in acting}
         truncations = {a: trunc_all and not terminations[a] for a in acting}
-        infos = self._infos(acting)
+        infos = self._infos(acting, res.summary)
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         if not self.agents:
             self._episode_over = True

@@ -475,10 +475,10 @@ class Simulator:
         the steps unrolled, the all-pairs kernel on the whole batch), which removes the Python and
         dispatcher overhead that dominates small batches; it agrees with the eager loop to float
         rounding (about 1e-6 relative in float32 over a decision). One compilation per (scenario
-        constants, mode, n, batch shape, dtype, device), shared by every simulator of the process
-        (:func:`decision_compile_seconds` sums their first-call times). The compiled path needs
-        the all-pairs interaction (the neighbour path runs eagerly) and falls back to eager with
-        one warning when ``torch.compile`` fails or the environment variable
+        constants, mode, n, batch shape, dtype, device, readout), shared by every simulator of
+        the process (:func:`decision_compile_seconds` sums their first-call times). The compiled
+        path needs the all-pairs interaction (the neighbour path runs eagerly) and falls back to
+        eager with one warning when ``torch.compile`` fails or the environment variable
         ``SWARM_NO_COMPILE`` is set.
 
         Args:
@@ -492,17 +492,36 @@ class Simulator:
                 before any step: the state is left untouched).
             ValueError: bad ``n``, or wrong shape, NaN or infinite ``u``; the state is left untouched.
         """
+        return self._run_decision(u, n, compiled, None)[0]
+
+    def decide(self, u, n: int, readout: Callable[[SimState, SimState], tuple[torch.Tensor, ...]], *,
+               compiled: bool | None = None) -> tuple[SimState, tuple[torch.Tensor, ...]]:
+        """:meth:`step_many`, then ``readout(before, after)`` on the states around the decision.
+
+        The environments read their observation, reward and termination off the new state with a
+        ``readout``; with ``compiled=True`` it is traced into the same compiled function as the
+        ``n`` physics steps (one call, one fused graph: at B = 1 the per-operation overhead of
+        building observations eagerly is as large as the physics). ``readout`` must be a pure
+        function of the two states returning a tuple of tensors, and hashable by value (a frozen
+        dataclass): it is part of the compilation key. Eager, it is called after the steps.
+
+        Returns:
+            (the new state, the tuple ``readout(before, after)``).
+        """
+        return self._run_decision(u, n, compiled, readout)
+
+    def _run_decision(self, u, n: int, compiled: bool | None, readout) -> tuple[SimState, tuple[torch.Tensor, ...]]:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive int (physics steps), got {n!r}")
         st = self.state
-        over = st.step > self.n_steps - n
-        if bool(over.any()):  # one check (a device sync) on the fast path
+        if int(st.step.max()) > self.n_steps - n:  # one check (a device sync) on the fast path
             if bool((st.step >= self.n_steps).any()):
                 done = (st.step >= self.n_steps).nonzero().flatten().tolist()
                 raise RuntimeError(
                     f"engagement(s) {done[:10]} already reached t_final = {self.scenario.t_final}; "
                     "reset them (reset() or reset(env_ids=...)) before stepping again"
                 )
+            over = st.step > self.n_steps - n
             ids = over.nonzero().flatten().tolist()
             left = int((self.n_steps - st.step[over]).min())
             raise RuntimeError(
@@ -513,15 +532,15 @@ class Simulator:
             u = self._check_input("u", u, (self.batch_size, self.n_defenders, 3))
         use = self.compile_step_many if compiled is None else bool(compiled)
         if use and self.interaction == "all_pairs":
-            out = _compiled_decision(self, st, self._eval, u, n)
+            out = _compiled_decision(self, st, self._eval, u, n, readout)
             if out is not None:
-                self._state, self._eval = out
-                return self._state
-        ev = self._eval
+                self._state, self._eval, extra = out
+                return self._state, extra
+        ev, before = self._eval, st
         for _ in range(n):
             st, ev = self._advance(st, ev, u, None, None)
         self._state, self._eval = st, ev
-        return self._state
+        return st, (() if readout is None else tuple(readout(before, st)))
 
     # -- rollout ------------------------------------------------------------------------------
     def rollout(
@@ -671,17 +690,23 @@ class _PureStepper:
         return physics._evaluate(self.params, st.attacker_pos, st.defender_pos, st.hvu_pos, ca, cd, ea, ed)
 
 
-def _decision_function(params: Params, mode: str, dtype: torch.dtype, n_attackers: int, n_defenders: int, n: int):
-    """The pure function (u, keys, episode, *state tensors, *evaluation tensors) -> new tensors, n steps."""
+def _decision_function(params: Params, mode: str, dtype: torch.dtype, n_attackers: int, n_defenders: int, n: int,
+                       readout=None):
+    """The pure function (u, keys, episode, *state tensors, *evaluation tensors) -> new tensors, n steps.
+
+    The outputs are the new state's and evaluation's tensors, then ``readout(before, after)``'s.
+    """
     n_state = len(_STATE_FIELDS)
 
     def decision(u, keys, episode, *tensors):
         st = SimState(*tensors[:n_state])
         ev = Evaluation(*tensors[n_state:])
+        before = st
         sim = _PureStepper(params, mode, dtype, n_attackers, n_defenders, keys, episode)
         for _ in range(n):  # unrolled by the tracer
             st, ev = sim._advance(st, ev, u, None, None)
-        return tuple(getattr(st, f) for f in _STATE_FIELDS) + tuple(getattr(ev, f) for f in _EVAL_FIELDS)
+        extra = () if readout is None else tuple(readout(before, st))
+        return tuple(getattr(st, f) for f in _STATE_FIELDS) + tuple(getattr(ev, f) for f in _EVAL_FIELDS) + extra
 
     # a code object of its own per key: dynamo caches compilations per code object (with a
     # recompile limit), and every key here is a separate specialisation
@@ -696,9 +721,9 @@ def _decision_fallback(reason: str) -> None:
                   "running it eagerly", RuntimeWarning, stacklevel=4)
 
 
-def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Tensor | None,
-                       n: int) -> tuple[SimState, Evaluation] | None:
-    """n steps by the compiled function; None means: run them eagerly (compilation unavailable)."""
+def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Tensor | None, n: int,
+                       readout=None) -> tuple[SimState, Evaluation, tuple[torch.Tensor, ...]] | None:
+    """n steps (and the readout) by the compiled function; None means: run them eagerly."""
     if _decisions["failed"] is not None:
         return None
     if not hasattr(torch, "compile") or os.environ.get("SWARM_NO_COMPILE"):
@@ -708,7 +733,7 @@ def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Te
         u = torch.zeros_like(st.defender_pos)
     tensors = (*(getattr(st, f) for f in _STATE_FIELDS), *(getattr(ev, f) for f in _EVAL_FIELDS))
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (u, *tensors))
-    key = (sim.params, sim.mode, n, tuple(st.attacker_pos.shape), sim.n_defenders, sim.dtype, sim.device, grad)
+    key = (sim.params, sim.mode, n, tuple(st.attacker_pos.shape), sim.n_defenders, sim.dtype, sim.device, grad, readout)
     args = (u, sim._keys, sim._episode, *tensors)
     fn = _decisions["fns"].get(key)
     if fn is not None:
@@ -724,7 +749,8 @@ def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Te
         t0 = time.perf_counter()
         tries = ([{"cpp_wrapper": True}] if not grad and sim.device.type == "cpu" else []) + [None]
         for i, options in enumerate(tries):
-            fn = torch.compile(_decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers, sim.n_defenders, n),
+            fn = torch.compile(_decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers, sim.n_defenders, n,
+                                                  readout),
                                fullgraph=True, dynamic=False, options=options)
             try:
                 out = fn(*args)
@@ -737,5 +763,5 @@ def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Te
                 return None
         _decisions["fns"][key] = fn
         _decisions["seconds"] += time.perf_counter() - t0
-    k = len(_STATE_FIELDS)
-    return SimState(*out[:k]), Evaluation(*out[k:])
+    k, e = len(_STATE_FIELDS), len(_STATE_FIELDS) + len(_EVAL_FIELDS)
+    return SimState(*out[:k]), Evaluation(*out[k:e]), tuple(out[e:])

@@ -39,7 +39,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from . import rng
-from .episode import EngagementCore, make_config
+from .episode import EngagementCore, make_config, summary_dict
 from .observations import defender_observations, global_state
 
 __all__ = ["HVUDefenseVecEnv", "make_vec_env"]
@@ -111,9 +111,11 @@ class HVUDefenseVecEnv(VecEnv):
 
     # -- observations -------------------------------------------------------------------------
     def _raw_obs(self, st) -> torch.Tensor:
+        """Observations of the engagements of ``st`` (any sub-batch), one row per slot."""
         if self.layout == "centralised":
             return global_state(st, self.config.obs).to(torch.float32)
-        return defender_observations(st, self.config.obs).to(torch.float32).reshape(self.num_envs, -1)
+        obs = defender_observations(st, self.config.obs).to(torch.float32)
+        return obs.reshape(obs.shape[0] * obs.shape[1], -1)
 
     def _obs(self, raw: torch.Tensor | None = None) -> np.ndarray:
         st = self._core.state
@@ -163,10 +165,10 @@ class HVUDefenseVecEnv(VecEnv):
             raise RuntimeError("step_wait() without step_async(actions)")
         a = self._check_actions(self._actions)
         self._actions = None
-        res = self._core.decide(a)
+        res = self._core.decide(a, view="global" if self.layout == "centralised" else "defenders")
         ended = res.ended
         m = self.n_defenders
-        final_t = self._raw_obs(res.after)
+        final_t = res.observation.reshape(self.num_envs, -1)
         final = final_t.cpu().numpy()
         if self.layout == "shared":
             acting = res.active_before
@@ -181,23 +183,20 @@ class HVUDefenseVecEnv(VecEnv):
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         done_idx = np.flatnonzero(dones)
         if done_idx.size:
-            after = res.after
             per = m if self.layout == "shared" else 1
-            eng = done_idx // per
-            hvu_q = after.hvu_q.cpu().numpy()[eng]
-            n_att = after.attacker_alive.sum(-1).cpu().numpy()[eng]
-            n_def = after.defender_alive.sum(-1).cpu().numpy()[eng]
+            summ = res.summary.numpy()[done_idx // per]
             for j, i in enumerate(done_idx.tolist()):
                 infos[i] = {
                     "terminal_observation": final[i].copy(),
                     "TimeLimit.truncated": bool(truncs[i]),
-                    "hvu_q": float(hvu_q[j]),
-                    "attackers_alive": int(n_att[j]),
-                    "defenders_alive": int(n_def[j]),
+                    **summary_dict(summ[j]),
                 }
-        if bool(ended.any()):
-            self._core.reset(env_ids=ended.nonzero().flatten())
-            return self._obs(), rewards, dones, infos
+        if bool(ended.any()):  # auto-reset: fresh observations of the reset engagements only
+            ids = ended.nonzero().flatten()
+            st = self._core.reset(env_ids=ids)
+            per = m if self.layout == "shared" else 1
+            slots = (ids[:, None] * per + torch.arange(per)).reshape(-1)
+            final_t = final_t.index_copy(0, slots, self._raw_obs(st.index(ids)).reshape(slots.numel(), -1))
         return self._obs(final_t), rewards, dones, infos
 
     def close(self) -> None:

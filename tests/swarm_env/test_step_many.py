@@ -1,20 +1,22 @@
 """Simulator.step_many: n physics steps with a held control, eager (exact) and compiled (to rounding).
 
 The compiled checks compile one decision function each (about 5-25 s on a loaded 2-core CPU, less
-with a warm inductor cache); the default run compiles a single key (P0, float32, B = 1, n = 3),
-shared by the simulator and the environment test. The other modes and float64 are marked slow.
+with a warm inductor cache); the default run compiles a single key (P0, float32, B = 1, n = 3, the
+ParallelEnv's readout), shared by the simulator and the environment test. The other modes, float64
+and the bare step_many (no readout) are marked slow.
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import pytest
 import torch
 
 from swarm_env import MODES, Simulator, load_scenario, simulator
+from swarm_env.episode import EngagementCore, make_config
 from swarm_env.hvu_defense_v0 import parallel_env
 
 D64 = torch.float64
@@ -53,13 +55,19 @@ def _assert_equal(a, b) -> None:
         assert torch.equal(getattr(a, f.name), getattr(b, f.name)), f.name
 
 
+def _twins(sc, b: int, seed, dtype=D64) -> tuple[Simulator, Simulator]:
+    """Two simulators reset to the same engagements."""
+    sims = tuple(Simulator(sc, b, seed=seed, dtype=dtype) for _ in range(2))
+    for sim in sims:
+        sim.reset()
+    return sims
+
+
 # -- eager: exactly n step() calls -----------------------------------------------------------------
 @pytest.mark.parametrize("mode", MODES)
 def test_eager_step_many_equals_n_steps_exactly(mode):
     sc = _hot(mode)
-    ref, got = (Simulator(sc, batch_size=3, seed=11, dtype=D64) for _ in range(2))
-    ref.reset()
-    got.reset()
+    ref, got = _twins(sc, 3, 11)
     for u in _controls(sc.n_steps // N_SUB, 3, D64):
         for _ in range(N_SUB):
             ref.step(u)
@@ -70,6 +78,48 @@ def test_eager_step_many_equals_n_steps_exactly(mode):
     if mode in ("P0", "P3"):  # attrition really removed agents
         assert not ref.state.attacker_alive.all()
     assert bool(got.done.all())
+
+
+def _env_readout(mode: str = "P0", view: str = "defenders"):
+    """The readout the ParallelEnv of _run_env uses (same key: the compiled function is shared)."""
+    return EngagementCore(make_config(mode=mode, action_repeat=N_SUB, **HOT)).readout(view)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_eager_decide_is_step_many_then_readout(mode):
+    ref, got = _twins(_hot(mode), 3, 4)
+    for view in ("defenders", "global", "none"):
+        readout = _env_readout(mode, view)
+        u = _controls(1, 3, D64, seed=7)[0]
+        before = ref.state
+        after = ref.step_many(u, N_SUB)
+        st, out = got.decide(u, N_SUB, readout)
+        _assert_equal(after, st)
+        want = readout(before, after)
+        assert len(out) == len(want) == 5
+        for w, g in zip(want, out):
+            assert torch.equal(w, g)
+    reward, terminated, active, summ, obs = out
+    assert reward.shape == (3,) and reward.dtype == D64 and summ.shape == (3, 7)
+    assert terminated.shape == (3,) and active.shape == (3, 5) and active.dtype == torch.bool
+    assert obs.shape == (3, 0)  # view "none"
+
+
+def test_readout_rules():
+    """Reward = Q_0 difference, P0 termination on the HVU's or the last attacker's death."""
+    sc = _hot("P0")
+    sim = Simulator(sc, batch_size=2, seed=0, dtype=D64)
+    before = sim.reset()
+    after = replace(before, hvu_q=torch.tensor([1.0, 0.0], dtype=D64), hvu_alive=torch.tensor([True, False]))
+    reward, terminated, active, summ, obs = _env_readout("P0")(before, after)
+    assert reward.tolist() == [0.0, -1.0]
+    assert terminated.tolist() == [False, True]
+    assert active.all()  # every defender alive at the start
+    assert summ[:, 0].tolist() == [1.0, 0.0] and summ[:, 1].tolist() == [1.0, 0.0]
+    assert summ[:, 2].tolist() == [20.0, 20.0] and summ[:, 3].tolist() == [5.0, 5.0]
+    assert obs.shape == (2, 5, make_config(mode="P0", **HOT).obs.obs_dim) and obs.dtype == torch.float32
+    with pytest.raises(ValueError, match="view"):
+        EngagementCore(make_config(mode="P0", **HOT)).readout("pixels")
 
 
 def test_step_many_u_none_is_zero_and_n_one_is_step():
@@ -215,15 +265,23 @@ def test_env_compile_option_is_plumbed_and_off_by_default():
 
 
 # -- compiled: equal to eager to rounding ----------------------------------------------------------------
-def _check_compiled_matches_eager(mode: str, dtype, rtol: float, b: int = 1) -> None:
+def _check_compiled_matches_eager(mode: str, dtype, rtol: float, b: int = 1, readout=None) -> None:
+    """Compiled step_many (or decide with ``readout``) against the eager loop, every decision."""
     sc = _hot(mode)
-    ref, got = (Simulator(sc, b, seed=[21 + i for i in range(b)], dtype=dtype) for _ in range(2))
-    ref.reset()
-    got.reset()
+    ref, got = _twins(sc, b, [21 + i for i in range(b)], dtype)
     for u in _controls(sc.n_steps // N_SUB, b, dtype, seed=1):
+        before = ref.state
         for _ in range(N_SUB):
             ref.step(u)
-        got.step_many(u, N_SUB, compiled=True)
+        if readout is None:
+            got.step_many(u, N_SUB, compiled=True)
+        else:
+            _, out = got.decide(u, N_SUB, readout, compiled=True)
+            for w, g in zip(readout(before, ref.state), out, strict=True):
+                if w.is_floating_point():
+                    torch.testing.assert_close(g, w, rtol=rtol, atol=rtol)
+                else:
+                    assert torch.equal(g, w)
         _assert_close(ref.state, got.state, rtol)
         _assert_close(ref._eval, got._eval, rtol)
     assert simulator._decisions["failed"] is None, simulator._decisions["failed"]
@@ -234,10 +292,19 @@ def _check_compiled_matches_eager(mode: str, dtype, rtol: float, b: int = 1) -> 
     keys = len(simulator._decisions["fns"])
     other = Simulator(sc, b, seed=3, dtype=dtype)
     other.reset()
-    other.step_many(None, N_SUB, compiled=True)
+    if readout is None:
+        other.step_many(None, N_SUB, compiled=True)
+    else:
+        other.decide(None, N_SUB, readout, compiled=True)
     assert len(simulator._decisions["fns"]) == keys
 
 
+def test_compiled_decide_matches_eager_p0_float32():
+    """Physics and readout in one compiled graph (the key the ParallelEnv test below reuses)."""
+    _check_compiled_matches_eager("P0", torch.float32, 1e-5, readout=_env_readout("P0"))
+
+
+@pytest.mark.slow
 def test_compiled_step_many_matches_eager_p0_float32():
     _check_compiled_matches_eager("P0", torch.float32, 1e-5)
 
