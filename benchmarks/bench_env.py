@@ -16,7 +16,7 @@ Measured, all in the same process (so on the same machine load):
   agent-steps/s = env-steps/s x agents. One mpe2 env step is one physics step.
 * ``HVUDefenseVecEnv`` (shared-policy layout) at B = 256: agent-steps/s = B x M / step time.
 * With ``--compile``: also the ParallelEnv and the VecEnv with ``compile=True`` (each decision one
-  ``torch.compile``'d function, :meth:`swarm_env.Simulator.step_many`), and their compile time
+  ``torch.compile``'d function with its readout, :meth:`swarm_env.Simulator.decide`), and their compile time
   (the first decision's wall time; inductor keeps an on-disk cache, so a second run of the script
   compiles faster: set ``TORCHINDUCTOR_CACHE_DIR`` to an empty folder for a cold compile).
 

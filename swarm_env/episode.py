@@ -2,7 +2,9 @@
 
 The ParallelEnv (B = 1), the centralised Gymnasium env (B = 1) and the SB3 VecEnv (B
 engagements) all hold one :class:`EngagementCore` and call the same :meth:`EngagementCore.decide`;
-nothing here loops over engagements.
+nothing here loops over engagements. What a decision reads off the new state (reward,
+termination, observation, info summary) is one pure :class:`Readout`, which the compiled decision
+traces into the same graph as the physics steps.
 
 Rules (MODEL.md, "Objective"; the issue's episode rules):
 
@@ -103,9 +105,10 @@ def make_config(
         max_cycles: truncate after this many decisions (default: at t_final only).
         obs_clip: scaled positions and velocities are clipped to +-obs_clip.
         device, dtype: of the simulator.
-        compile: run each decision (``action_repeat`` physics steps) as one ``torch.compile``'d
-            function (:meth:`Simulator.step_many` with ``compiled=True``): several times faster
-            per decision at small batches once compiled, the same results to float rounding;
+        compile: run each decision (``action_repeat`` physics steps and the :class:`Readout`)
+            as one ``torch.compile``'d function (:meth:`Simulator.decide` with
+            ``compiled=True``): several times faster per decision at small batches once
+            compiled, the same results to float rounding;
             the first decision compiles (tens of seconds on CPU). Default False (eager). Falls
             back to eager with a warning when compilation fails or ``SWARM_NO_COMPILE`` is set.
         **overrides: any :class:`Scenario` field (``t_final=5``, ``n_attackers=10``, ...).
@@ -308,9 +311,6 @@ class EngagementCore:
     def reward(self, before: SimState, after: SimState) -> torch.Tensor:
         cfg = self.config
         return _reward(before, after, cfg.shaping_attackers, cfg.shaping_defenders)
-
-    def remaining_steps(self) -> torch.Tensor:
-        return self.sim.n_steps - self.sim.state.step
 
     def decide(self, a: torch.Tensor, view: str = "defenders") -> DecisionResult:
         """One decision for all engagements.

@@ -98,11 +98,13 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, compile=False, **overrides)``
 * ``max_cycles``: truncate after this many decisions.
 * ``obs_clip``: scaled positions and velocities are clipped to +-obs_clip.
 * ``device``, ``dtype``: of the simulator (torch device, float32 or float64).
-* ``compile``: run each decision's ``action_repeat`` physics steps as one ``torch.compile``'d
-  function (``Simulator.step_many(compiled=True)``): the same results to float rounding and
-  several times faster per step at B = 1 after the first decision, which compiles (tens of
-  seconds on CPU, once per process and configuration). Default False. Falls back to eager with a
-  warning if compilation fails or the environment variable ``SWARM_NO_COMPILE`` is set.
+* ``compile``: run each decision as one ``torch.compile``'d function (``Simulator.decide`` with
+  ``compiled=True``): the ``action_repeat`` physics steps and the readout of the new state
+  (observations, reward, termination, infos; :class:`swarm_env.episode.Readout`) in one fused
+  graph. The same results to float rounding and about 6x faster per step at B = 1 after the
+  first decision, which compiles (seconds to tens of seconds on CPU, once per process and
+  configuration; inductor caches on disk). Default False. Falls back to eager with a warning if
+  compilation fails or the environment variable ``SWARM_NO_COMPILE`` is set.
 * ``**overrides``: any Scenario field (``t_final=5``, ``n_attackers=10``, ...); an unknown keyword
   raises ``TypeError`` naming it.
 
