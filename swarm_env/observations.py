@@ -149,57 +149,53 @@ def _time_left(state: SimState, spec: ObservationSpec) -> torch.Tensor:
     return ((spec.t_final - state.t) / spec.t_final).clamp(0.0, 1.0)
 
 
-def _nearest(
-    rel_pos: torch.Tensor, rel_vel: torch.Tensor, q: torch.Tensor, valid: torch.Tensor, k: int, spec: ObservationSpec
-) -> torch.Tensor:
+def _nearest(rel_pos: torch.Tensor, ent_vel: torch.Tensor, obs_vel: torch.Tensor, q: torch.Tensor,
+             valid: torch.Tensor, k: int, spec: ObservationSpec) -> torch.Tensor:
     """Features of the k nearest valid entities, (B, M, k * 8).
 
     Args:
-        rel_pos, rel_vel: (B, M, K, 3) entity minus observer; q: (B, M, K) or (B, 1, K);
-        valid: (B, M, K) bool.
+        rel_pos: (B, M, K, 3) entity position minus observer position.
+        ent_vel: (B, K, 3) entity velocities; obs_vel: (B, M, 3) observer velocities (the relative
+            velocity is formed for the k selected entities only).
+        q: (B, K) entity Q; valid: (B, M, K) bool.
     """
     b, m, n_ent = rel_pos.shape[:3]
-    out = rel_pos.new_zeros(b, m, k, ENTITY_FEATURES)
     kk = min(k, n_ent)
     if kk == 0:
-        return out.view(b, m, k * ENTITY_FEATURES)
-    d2 = (rel_pos * rel_pos).sum(-1)
-    d2 = torch.where(valid, d2, torch.full_like(d2, math.inf))
+        return rel_pos.new_zeros(b, m, k * ENTITY_FEATURES)
+    d2 = (rel_pos * rel_pos).sum(-1).masked_fill(~valid, math.inf)
     dist, idx = torch.topk(d2, kk, dim=-1, largest=False, sorted=True)
-    present = torch.isfinite(dist)
+    pres = torch.isfinite(dist).to(rel_pos.dtype)[..., None]  # (B, M, kk, 1)
     idx3 = idx[..., None].expand(b, m, kk, 3)
-    p = torch.gather(rel_pos, 2, idx3) / spec.pos_scale
-    v = torch.gather(rel_vel, 2, idx3) / spec.vel_scale
-    qq = torch.gather(q.expand(b, m, n_ent), 2, idx)
-    pres = present.to(rel_pos.dtype)
-    feat = torch.cat([p.clamp(-spec.clip, spec.clip), v.clamp(-spec.clip, spec.clip), qq[..., None], pres[..., None]], dim=-1)
-    out[:, :, :kk] = feat * pres[..., None]
-    return out.view(b, m, k * ENTITY_FEATURES)
+    c = spec.clip
+    p = torch.gather(rel_pos, 2, idx3).div(spec.pos_scale).clamp(-c, c)
+    v = (torch.gather(ent_vel[:, None].expand(b, m, n_ent, 3), 2, idx3) - obs_vel[:, :, None]).div(spec.vel_scale).clamp(-c, c)
+    qq = torch.gather(q[:, None].expand(b, m, n_ent), 2, idx)[..., None]
+    feat = torch.cat([p, v, qq, torch.ones_like(qq)], dim=-1) * pres  # absent: all zeros (presence 0)
+    if kk < k:
+        feat = torch.nn.functional.pad(feat, (0, 0, 0, k - kk))
+    return feat.reshape(b, m, k * ENTITY_FEATURES)
 
 
 def defender_observations(state: SimState, spec: ObservationSpec) -> torch.Tensor:
     """Per-defender observations (B, M, obs_dim) in the state's dtype (see the module table)."""
     dp, dv = state.defender_pos, state.defender_vel
     b, m = dp.shape[:2]
-    hvu = state.hvu_pos[:, None, :]
     c = spec.clip
-    own_p = ((dp - hvu) / spec.pos_scale).clamp(-c, c)
+    own_p = ((dp - state.hvu_pos[:, None, :]) / spec.pos_scale).clamp(-c, c)
     own_v = (dv / spec.vel_scale).clamp(-c, c)
-    own_q = state.defender_q[..., None]
-    hvu_q = state.hvu_q[:, None, None].expand(b, m, 1)
-    tl = _time_left(state, spec)[:, None, None].expand(b, m, 1)
+    head = torch.stack([state.defender_q, state.hvu_q[:, None].expand(b, m),
+                        _time_left(state, spec)[:, None].expand(b, m)], dim=-1)
     # attackers
     rel_a = state.attacker_pos[:, None, :, :] - dp[:, :, None, :]
-    relv_a = state.attacker_vel[:, None, :, :] - dv[:, :, None, :]
     valid_a = state.attacker_alive[:, None, :].expand(b, m, -1)
-    att = _nearest(rel_a, relv_a, state.attacker_q[:, None, :], valid_a, spec.k_attackers, spec)
+    att = _nearest(rel_a, state.attacker_vel, dv, state.attacker_q, valid_a, spec.k_attackers, spec)
     # other defenders
     rel_d = dp[:, None, :, :] - dp[:, :, None, :]
-    relv_d = dv[:, None, :, :] - dv[:, :, None, :]
     not_self = ~torch.eye(m, dtype=torch.bool, device=dp.device)[None]
     valid_d = state.defender_alive[:, None, :] & not_self
-    dfd = _nearest(rel_d, relv_d, state.defender_q[:, None, :], valid_d, spec.k_defenders, spec)
-    return torch.cat([own_p, own_v, own_q, hvu_q, tl, att, dfd], dim=-1)
+    dfd = _nearest(rel_d, dv, dv, state.defender_q, valid_d, spec.k_defenders, spec)
+    return torch.cat([own_p, own_v, head, att, dfd], dim=-1)
 
 
 def _entities(pos: torch.Tensor, vel: torch.Tensor, q: torch.Tensor, alive: torch.Tensor, hvu: torch.Tensor,
