@@ -322,8 +322,8 @@ def test_compiled_step_many_matches_eager_float64_batched(mode):
 
 
 # -- environments ------------------------------------------------------------------------------------------
-def _run_env(compile: bool, decisions: int = 12) -> list:
-    env = parallel_env(mode="P0", action_repeat=N_SUB, compile=compile, **HOT)
+def _run_env(compile: bool, decisions: int = 12, mode: str = "P0") -> list:
+    env = parallel_env(mode=mode, action_repeat=N_SUB, compile=compile, **HOT)
     obs, _ = env.reset(seed=9)
     rng = np.random.default_rng(0)
     out = [obs]
@@ -336,7 +336,17 @@ def _run_env(compile: bool, decisions: int = 12) -> list:
 
 
 def test_parallel_env_compile_matches_eager():
-    (ref, ref_st), (got, got_st) = _run_env(False), _run_env(True)
+    _check_env_compile_matches_eager("P0")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["P1", "P2", "P3"])
+def test_parallel_env_compile_matches_eager_other_modes(mode):
+    _check_env_compile_matches_eager(mode)
+
+
+def _check_env_compile_matches_eager(mode: str) -> None:
+    (ref, ref_st), (got, got_st) = _run_env(False, mode=mode), _run_env(True, mode=mode)
     assert len(ref) == len(got)
     for r, g in zip(ref[1:], got[1:]):
         obs_r, rew_r, term_r, trunc_r, info_r = r
@@ -345,9 +355,12 @@ def test_parallel_env_compile_matches_eager():
         for a in obs_r:
             np.testing.assert_allclose(obs_g[a], obs_r[a], rtol=1e-5, atol=1e-5)
             assert rew_g[a] == pytest.approx(rew_r[a], abs=1e-6)
+            assert info_g[a].keys() == info_r[a].keys()
             assert info_g[a]["attackers_alive"] == info_r[a]["attackers_alive"]
+            assert info_g[a]["hvu_q"] == pytest.approx(info_r[a]["hvu_q"], abs=1e-5)
     _assert_close(ref_st, got_st, 1e-5)
-    assert not ref_st.attacker_alive.all()
+    if mode in ("P0", "P3"):
+        assert not ref_st.attacker_alive.all()
 
 
 @pytest.mark.slow
