@@ -242,7 +242,8 @@ class DecisionResult:
             threshold, P1/P2: all).
         died: (B, M) defenders that stopped being active during this decision.
         summary: (B, 7) float64 :func:`summary` of ``after``.
-        observation: the readout's observation of ``after`` (float32; see :class:`Readout`).
+        observation: the readout's observation of ``after`` (float32, on the simulator's device
+            unlike the other fields; see :class:`Readout`).
     """
 
     before: SimState

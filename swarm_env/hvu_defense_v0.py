@@ -101,8 +101,8 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, compile=False, **overrides)``
 * ``compile``: run each decision as one ``torch.compile``'d function (``Simulator.decide`` with
   ``compiled=True``): the ``action_repeat`` physics steps and the readout of the new state
   (observations, reward, termination, infos; :class:`swarm_env.episode.Readout`) in one fused
-  graph. The same results to float rounding and about 6x faster per step at B = 1 after the
-  first decision, which compiles (seconds to tens of seconds on CPU, once per process and
+  graph. The same results to float rounding and faster per step at B = 1 (measured: 6.3x on
+  small_20v5, 3.3x on paper_100v25) after the first decision, which compiles (seconds to tens of seconds on CPU, once per process and
   configuration; inductor caches on disk). Default False. Falls back to eager with a warning if
   compilation fails or the environment variable ``SWARM_NO_COMPILE`` is set.
 * ``**overrides``: any Scenario field (``t_final=5``, ``n_attackers=10``, ...); an unknown keyword
@@ -186,8 +186,8 @@ class raw_env(EnvRendering, ParallelEnv):
         """Per-agent observations (fresh arrays); ``obs`` is the (1, M, obs_dim) readout when at hand."""
         if obs is None:
             obs = defender_observations(self._core.state, self.config.obs)
-        rows = obs[0].to(torch.float32).cpu().numpy().copy()  # one copy; the rows are views of it
-        return {a: rows[self._index[a]] for a in agents}
+        rows = obs[0].to(torch.float32).cpu().numpy()
+        return {a: rows[self._index[a]].copy() for a in agents}
 
     def _infos(self, agents: list[str], summ: torch.Tensor | None = None) -> dict[str, dict]:
         row = (summary(self._core.state) if summ is None else summ)[0].tolist()

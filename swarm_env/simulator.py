@@ -501,7 +501,7 @@ class Simulator:
         The environments read their observation, reward and termination off the new state with a
         ``readout``; with ``compiled=True`` it is traced into the same compiled function as the
         ``n`` physics steps (one call, one fused graph: at B = 1 the per-operation overhead of
-        building observations eagerly is as large as the physics). ``readout`` must be a pure
+        building observations eagerly is as large as the compiled physics). ``readout`` must be a pure
         function of the two states returning a tuple of tensors, and hashable by value (a frozen
         dataclass): it is part of the compilation key. Eager, it is called after the steps.
 

@@ -195,7 +195,7 @@ class HVUDefenseVecEnv(VecEnv):
             ids = ended.nonzero().flatten()
             st = self._core.reset(env_ids=ids)
             per = m if self.layout == "shared" else 1
-            slots = (ids[:, None] * per + torch.arange(per)).reshape(-1)
+            slots = (ids[:, None] * per + torch.arange(per)).reshape(-1).to(final_t.device)
             final_t = final_t.index_copy(0, slots, self._raw_obs(st.index(ids)).reshape(slots.numel(), -1))
         return self._obs(final_t), rewards, dones, infos
 

@@ -57,3 +57,29 @@ def test_cuda_ten_thousand_attackers_float32():
     with torch.no_grad():
         h = sim.rollout(n_steps=5)
     assert torch.isfinite(h.final.attacker_pos).all()
+
+
+@pytest.mark.parametrize("layout", ["shared", "centralised"])
+def test_cuda_vec_env_equals_cpu_across_auto_resets(layout):
+    """The VecEnv on the GPU: same observations, rewards and dones as on the CPU, through deaths and resets."""
+    import numpy as np
+
+    from swarm_env.vec_env import HVUDefenseVecEnv
+
+    kw = dict(mode="P0", action_repeat=3, attacker_distance=4.0, attacker_spread=6.0, defender_radius=3.0,
+              lambda_a=1.0, lambda_d=1.0, t_final=3.0, dtype=D64)
+    runs = []
+    for dev in ("cpu", "cuda"):
+        venv = HVUDefenseVecEnv(4, layout=layout, device=dev, **kw)
+        venv.seed(3)
+        rows = [venv.reset()]
+        rng = np.random.default_rng(0)
+        for _ in range(25):  # past t_final: every engagement auto-resets at least once
+            rows.append(venv.step(rng.uniform(-1, 1, (venv.num_envs, *venv.action_space.shape)).astype(np.float32))[:3])
+        runs.append(rows)
+    cpu, gpu = runs
+    np.testing.assert_allclose(gpu[0], cpu[0], rtol=1e-9, atol=1e-9)
+    for (o_c, r_c, d_c), (o_g, r_g, d_g) in zip(cpu[1:], gpu[1:], strict=True):
+        np.testing.assert_array_equal(d_g, d_c)
+        np.testing.assert_allclose(r_g, r_c, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(o_g, o_c, rtol=1e-9, atol=1e-9)
