@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import random
+
+import numpy as np
 import pytest
 import torch
 
@@ -14,3 +18,28 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+def _global_rng_states() -> tuple:
+    return torch.get_rng_state(), np.random.get_state(), random.getstate()  # noqa: NPY002
+
+
+@pytest.fixture
+def global_rngs_untouched():
+    """A context manager: seeds the global numpy, ``random`` and torch generators, runs the block
+    and asserts that it left all three states exactly as they were (nothing drew from them)."""
+
+    @contextlib.contextmanager
+    def untouched(seed: int = 123):
+        np.random.seed(seed)  # noqa: NPY002 (the global generators are the point)
+        random.seed(seed)
+        torch.manual_seed(seed)
+        t_state, (kind, keys, pos, gauss, cached), py_state = _global_rng_states()
+        yield
+        t_after, (kind2, keys2, pos2, gauss2, cached2), py_after = _global_rng_states()
+        assert torch.equal(t_after, t_state), "the block drew from torch's global generator"
+        assert (kind2, pos2, gauss2, cached2) == (kind, pos, gauss, cached) and np.array_equal(keys2, keys), (
+            "the block drew from numpy's global generator")
+        assert py_after == py_state, "the block drew from random's global generator"
+
+    return untouched

@@ -20,14 +20,6 @@ ID = "swarm_env/HVUDefense-v0"
 FIGHT = dict(t_final=10.0, lambda_a=1.0, lambda_d=1.0, attacker_distance=14.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def test_gymnasium_check_env_on_made_env():
     env = gym.make(ID, t_final=5.0, mode="P0")
     assert isinstance(env.unwrapped, HVUDefenseGymEnv)

@@ -12,14 +12,6 @@ from swarm_env import Simulator, load_scenario
 from swarm_env.observations import ENTITY_FEATURES, ObservationSpec, defender_observations, global_state
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _state(mode="P2", b=3, steps=0, seed=0, **kw):
     sim = Simulator(load_scenario("small_20v5", mode=mode, **kw), batch_size=b, seed=seed, dtype=torch.float64)
     st = sim.reset()

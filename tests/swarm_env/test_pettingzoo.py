@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import random
 import warnings
 
 import numpy as np
@@ -22,14 +21,6 @@ from swarm_env.hvu_defense_v0 import parallel_env
 SHORT = dict(t_final=5.0)
 # a close, lethal fight: deaths within a few seconds
 FIGHT = dict(t_final=10.0, lambda_a=1.0, lambda_d=1.0, attacker_distance=14.0)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _random_actions(env, rng):
@@ -101,18 +92,11 @@ def test_full_episode_determinism(mode):
     np.testing.assert_array_equal(first["defender_0"], back["defender_0"])
 
 
-def test_global_rngs_untouched():
-    np.random.seed(123)  # noqa: NPY002
-    random.seed(123)
-    torch.manual_seed(123)
-    expected = (np.random.random(), random.random(), torch.rand(1).item())  # noqa: NPY002
-    np.random.seed(123)  # noqa: NPY002
-    random.seed(123)
-    torch.manual_seed(123)
-    e = parallel_env(mode="P0", **SHORT)
-    _run(e, seed=0)
-    e.reset()
-    assert (np.random.random(), random.random(), torch.rand(1).item()) == expected  # noqa: NPY002
+def test_global_rngs_untouched(global_rngs_untouched):
+    with global_rngs_untouched():
+        e = parallel_env(mode="P0", **SHORT)
+        _run(e, seed=0)
+        e.reset()
 
 
 # -- episode ends ------------------------------------------------------------------------------

@@ -364,16 +364,12 @@ def test_reset_without_seed_starts_a_new_episode_and_reseeding_repeats():
     assert torch.equal(a, c)
 
 
-def test_seeding_leaves_global_generators_untouched():
-    torch.manual_seed(123)
-    np.random.seed(123)  # noqa: NPY002 (the global generator is the point)
-    t_state, n_state = torch.get_rng_state(), np.random.get_state()[1].copy()  # noqa: NPY002
-    sim = Simulator(load_scenario("small_20v5", mode="P0", t_final=1.0), 4, seed=9)
-    sim.rollout(reset=True)
-    sim.reset(seed=3)
-    Simulator(load_scenario("small_20v5"), 2)  # seed=None draws OS entropy, not the global RNG
-    assert torch.equal(torch.get_rng_state(), t_state)
-    assert np.array_equal(np.random.get_state()[1], n_state)  # noqa: NPY002
+def test_seeding_leaves_global_generators_untouched(global_rngs_untouched):
+    with global_rngs_untouched():
+        sim = Simulator(load_scenario("small_20v5", mode="P0", t_final=1.0), 4, seed=9)
+        sim.rollout(reset=True)
+        sim.reset(seed=3)
+        Simulator(load_scenario("small_20v5"), 2)  # seed=None draws OS entropy, not the global RNG
 
 
 def test_partial_reset_touches_only_the_given_engagements():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import random
 
 import numpy as np
 import pytest
@@ -17,14 +16,6 @@ from swarm_env.vec_env import HVUDefenseVecEnv
 
 FIGHT = dict(t_final=10.0, lambda_a=1.0, lambda_d=1.0, attacker_distance=14.0)
 M = 5
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.mark.parametrize("mode", ["P0", "P2", "P3"])
@@ -150,21 +141,14 @@ def test_observations_inside_space():
             assert venv.observation_space.contains(info[i]["terminal_observation"])
 
 
-def test_bad_input_and_rng():
+def test_bad_input_and_rng(global_rngs_untouched):
     venv = HVUDefenseVecEnv(2, t_final=2.0)
     with pytest.raises(RuntimeError, match="reset"):
         venv.step(np.zeros((10, 3)))
-    np.random.seed(0)  # noqa: NPY002
-    random.seed(0)
-    torch.manual_seed(0)
-    ref = (np.random.random(), random.random(), torch.rand(1).item())  # noqa: NPY002
-    np.random.seed(0)  # noqa: NPY002
-    random.seed(0)
-    torch.manual_seed(0)
-    venv.seed()
-    venv.reset()
-    venv.step(np.zeros((10, 3)))
-    assert (np.random.random(), random.random(), torch.rand(1).item()) == ref  # noqa: NPY002
+    with global_rngs_untouched(0):
+        venv.seed()
+        venv.reset()
+        venv.step(np.zeros((10, 3)))
     before = venv.simulator.state.defender_pos.clone()
     bad = np.zeros((10, 3))
     bad[7, 1] = math.inf
