@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from .episode import EngagementCore, make_config, summary_dict, survivors
+from .episode import summary_dict, survivors
 from .observations import global_state
 from .render import EnvRendering
 
@@ -37,19 +37,11 @@ class HVUDefenseGymEnv(EnvRendering, gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 2}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.config = make_config(**kwargs)
-        self.scenario = self.config.scenario
-        self.render_mode = render_mode
+        self._init_single(render_mode, kwargs)
         m = self.scenario.n_defenders
         self.observation_space = self.config.obs.state_space()
         self.action_space = spaces.Box(-1.0, 1.0, (m * 3,), dtype=np.float32)
-        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / (self.config.action_repeat * self.scenario.dt)))}
-        self._core = EngagementCore(self.config, batch_size=1)
         self._over = False
-        self._renderer = None
-        self._window = None
 
     def _obs(self) -> np.ndarray:
         return global_state(self._core.state, self.config.obs)[0].to(torch.float32).cpu().numpy().copy()

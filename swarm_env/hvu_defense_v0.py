@@ -124,7 +124,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseWrapper, parallel_to_aec, wrappers
 
-from .episode import EngagementCore, make_config, summary, summary_dict
+from .episode import summary, summary_dict
 from .observations import defender_observations, global_state
 from .render import EnvRendering
 
@@ -151,11 +151,7 @@ class raw_env(EnvRendering, ParallelEnv):
                 "render_fps": 10}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.config = make_config(**kwargs)
-        self.scenario = self.config.scenario
-        self.render_mode = render_mode
+        self._init_single(render_mode, kwargs)
         self.possible_agents = [f"defender_{k}" for k in range(self.scenario.n_defenders)]
         self.agents: list[str] = []
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
@@ -168,10 +164,6 @@ class raw_env(EnvRendering, ParallelEnv):
                               for k, a in enumerate(self.possible_agents)}
         self.state_space = spec.state_space()
         self.max_cycles = self.config.max_cycles
-        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / (self.config.action_repeat * self.scenario.dt)))}
-        self._core = EngagementCore(self.config, batch_size=1)
-        self._renderer = None
-        self._window = None
         self._episode_over = False
 
     # -- spaces -------------------------------------------------------------------------------

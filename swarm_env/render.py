@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from .episode import EngagementCore, make_config
 from .scenario import Scenario
 from .simulator import SimState
 
@@ -177,14 +178,29 @@ class HumanWindow:
 
 
 class EnvRendering:
-    """``render()`` and ``close()`` of the B = 1 environments (ParallelEnv, Gymnasium env).
+    """The common set-up, ``render()`` and ``close()`` of the B = 1 environments (ParallelEnv,
+    Gymnasium env).
 
-    The environment provides ``render_mode``, ``scenario`` and ``_core`` (an EngagementCore);
-    ``_warn`` is how it reports a call without a render mode.
+    The environment calls :meth:`_init_single` first in its ``__init__`` (it sets ``config``,
+    ``scenario``, ``render_mode``, the ``render_fps`` of ``metadata`` and ``_core``, one
+    EngagementCore); ``_warn`` is how it reports a call without a render mode.
     """
 
     _renderer: Renderer | None = None
     _window: HumanWindow | None = None
+
+    def _init_single(self, render_mode: str | None, kwargs: dict) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.config = make_config(**kwargs)
+        self.scenario = self.config.scenario
+        self.render_mode = render_mode
+        # one frame per decision
+        fps = max(1, round(1.0 / (self.config.action_repeat * self.scenario.dt)))
+        self.metadata = {**self.metadata, "render_fps": fps}
+        self._core = EngagementCore(self.config, batch_size=1)
+        self._renderer = None
+        self._window = None
 
     def _warn(self, msg: str) -> None:
         warnings.warn(msg, stacklevel=3)
