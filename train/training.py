@@ -23,11 +23,10 @@ uninterrupted one (an uninterrupted run with the same seed is).
 
 from __future__ import annotations
 
+import io
 import json
-import os
 import pickle
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -43,35 +42,21 @@ from swarm_env.vec_env import make_vec_env
 
 from .config import TrainConfig, algo_class
 from .evaluation import evaluate_controller, summary
-from .runs import make_run_dir, write_json
+from .runs import atomic_write_bytes, make_run_dir, write_json
 
 __all__ = ["build_model", "latest_checkpoint", "train"]
 
 
 # -- atomic model files -----------------------------------------------------------------------------
 def _atomic_save_model(model, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".zip")
-    os.close(fd)
-    try:
-        model.save(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    buf = io.BytesIO()
+    model.save(buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _atomic_save_norm(venv: VecNormalize, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".pkl")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            # VecNormalize.save pickles the wrapper without its venv
-            pickle.dump(venv, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    # VecNormalize pickles without its venv (what VecNormalize.save writes)
+    atomic_write_bytes(path, pickle.dumps(venv))
 
 
 def _save_pair(model, venv: VecNormalize | None, folder: Path, prefix: str) -> None:
