@@ -305,14 +305,6 @@ class EngagementCore:
         self._started = True
         return st
 
-    def terminal(self, st: SimState) -> torch.Tensor:
-        """(B,) engagements in a terminal state (the module docstring's rules)."""
-        return _terminal(self.mode, st)
-
-    def reward(self, before: SimState, after: SimState) -> torch.Tensor:
-        cfg = self.config
-        return _reward(before, after, cfg.shaping_attackers, cfg.shaping_defenders)
-
     def decide(self, a: torch.Tensor, view: str = "defenders") -> DecisionResult:
         """One decision for all engagements.
 
