@@ -119,8 +119,11 @@ def make_config(
     """
     unknown = sorted(k for k in overrides if k not in Scenario.model_fields)
     if unknown:
+        # Python's own wording ("got an unexpected keyword argument 'frameskip'"): clients such as
+        # TorchRL's GymEnv match it to retry without an optional keyword
         raise TypeError(
-            f"unknown keyword argument(s) {', '.join(repr(k) for k in unknown)}: not an environment option "
+            "environment got " + " and ".join(f"an unexpected keyword argument {k!r}" for k in unknown)
+            + ": not an environment option "
             f"({', '.join(ENV_OPTIONS)}) nor a Scenario field ({', '.join(Scenario.model_fields)})"
         )
     if mode is not None:

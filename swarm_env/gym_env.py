@@ -9,7 +9,10 @@ Observation space      Box, (2 + 8 * (N + M),) float32: the global state of
 Reward                 the team reward of :mod:`swarm_env.hvu_defense_v0` (Python float)
 =====================  =================================================================
 
-Same keyword arguments as :func:`swarm_env.hvu_defense_v0.parallel_env`. ``terminated`` follows
+Same keyword arguments as :func:`swarm_env.hvu_defense_v0.parallel_env` (but ``strict``: there are
+no per-agent actions to reject); an unknown one raises ``TypeError`` in Python's wording ("got an
+unexpected keyword argument 'frameskip'", on which TorchRL's ``GymEnv`` retries without it).
+``metadata["render_fps"]`` is the decision rate. ``terminated`` follows
 the whole-engagement rules (P0: HVU or every attacker destroyed; P3: every attacker dropped);
 ``truncated`` is t_f (or ``max_cycles`` decisions). Actions of destroyed or dropped defenders
 are ignored. ``info`` carries ``hvu_q`` and the survivors.
@@ -24,7 +27,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from .episode import summary_dict, survivors
+from .episode import DECISION_SECONDS, summary_dict, survivors
 from .observations import global_state
 from .render import EnvRendering
 
@@ -34,7 +37,8 @@ __all__ = ["HVUDefenseGymEnv"]
 class HVUDefenseGymEnv(EnvRendering, gym.Env):
     """One centralised agent controlling every defender (see the module docstring)."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 2}
+    # render_fps: the default decision rate; an instance sets its own (1 / (action_repeat * dt))
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": round(1 / DECISION_SECONDS)}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
         self._init_single(render_mode, kwargs)

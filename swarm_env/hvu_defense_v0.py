@@ -52,8 +52,10 @@ Action
 Box(-1, 1, (3,)): the defender's acceleration divided by u_max, held for ``action_repeat``
 physics steps. Out-of-bound values are clipped to [-1, 1] (not an error); NaN or infinite values,
 a wrong shape, missing or unknown agents raise ``ValueError`` naming the agent, and leave the
-simulator untouched. Actions of destroyed (P0) or dropped (P3) defenders are not accepted: they
-have left ``agents``.
+simulator untouched. Actions of destroyed (P0) or dropped (P3) defenders, which have left
+``agents``, are ignored, as PettingZoo's own ``aec_to_parallel`` wrapper does (TorchRL's
+``PettingZooWrapper(use_mask=True)``, BenchMARL and AgileRL send them on the step after a death);
+``strict=True`` makes them a ``ValueError``.
 
 Rewards
 -------
@@ -79,19 +81,26 @@ Episode End
 * P1, P2: agents never leave.
 * Truncation of all remaining agents at t_f (and after ``max_cycles`` decisions, if given).
   When t_f is not a multiple of the decision, the last decision takes only the remaining steps.
+* A ``step`` after the end (``agents`` empty) changes nothing and returns five empty dicts, as
+  PettingZoo's ``aec_to_parallel`` wrapper does (SuperSuit's ``black_death_v3`` takes such a
+  step); ``strict=True`` makes it a ``RuntimeError``. ``reset()`` starts the next episode.
 
 ``infos[agent]`` carries ``hvu_q``, ``hvu_alive``, ``attackers_alive``, ``defenders_alive``,
 ``attackers_q_sum``, ``defenders_q_sum`` and ``t``.
 
 Arguments
 ---------
-``parallel_env(scenario="small_20v5", mode=None, render_mode=None, action_repeat=None,
+``parallel_env(scenario="small_20v5", mode=None, render_mode=None, strict=False, action_repeat=None,
 k_attackers=8, k_defenders=4, shaping_attackers=0.0, shaping_defenders=0.0, max_cycles=None,
 obs_clip=10.0, device="cpu", dtype=torch.float32, compile=False, **overrides)``
 
 * ``scenario``: name (``small_20v5``, ``paper_100v25``, ``paper_50v50``), YAML path, mapping or Scenario.
 * ``mode``: "P0" ... "P3" (default the scenario's).
-* ``render_mode``: None, "rgb_array" (``render()`` returns an (H, W, 3) uint8 frame) or "human".
+* ``render_mode``: None, "rgb_array" (``render()`` returns an (H, W, 3) uint8 frame) or "human";
+  ``metadata["render_fps"]`` is the decision rate ``1 / (action_repeat * dt)`` (one frame per
+  decision, rounded; 2 by default, the class's value).
+* ``strict``: reject actions of departed agents (``ValueError``) and a step after the end
+  (``RuntimeError``) instead of ignoring them. Default False.
 * ``action_repeat``: physics steps per decision (default ``round(0.5 / dt)``).
 * ``k_attackers``, ``k_defenders``: observation sizes.
 * ``shaping_attackers``, ``shaping_defenders``: reward weights.
@@ -106,7 +115,8 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, compile=False, **overrides)``
   configuration; inductor caches on disk). Default False. Falls back to eager with a warning if
   compilation fails or the environment variable ``SWARM_NO_COMPILE`` is set.
 * ``**overrides``: any Scenario field (``t_final=5``, ``n_attackers=10``, ...); an unknown keyword
-  raises ``TypeError`` naming it.
+  raises ``TypeError`` in Python's wording ("got an unexpected keyword argument 'frameskip'",
+  which TorchRL's ``GymEnv`` relies on) with the known ones.
 
 Version History
 ---------------
@@ -124,7 +134,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseWrapper, parallel_to_aec, wrappers
 
-from .episode import summary, summary_dict
+from .episode import DECISION_SECONDS, summary, summary_dict
 from .observations import defender_observations, global_state
 from .render import EnvRendering
 
@@ -147,11 +157,15 @@ def check_agent_action(agent: str, action: Any) -> np.ndarray:
 class raw_env(EnvRendering, ParallelEnv):
     """The native parallel environment (see the module docstring for the full description)."""
 
+    # render_fps: the default decision rate; an instance sets its own (1 / (action_repeat * dt))
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "name": "hvu_defense_v0", "is_parallelizable": True,
-                "render_fps": 10}
+                                          "render_fps": round(1 / DECISION_SECONDS)}
 
-    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+    def __init__(self, render_mode: str | None = None, strict: bool = False, **kwargs: Any) -> None:
+        if not isinstance(strict, bool):
+            raise TypeError(f"strict must be True or False, got {strict!r}")
         self._init_single(render_mode, kwargs)
+        self.strict = strict
         self.possible_agents = [f"defender_{k}" for k in range(self.scenario.n_defenders)]
         self.agents: list[str] = []
         self._index = {a: k for k, a in enumerate(self.possible_agents)}
@@ -220,26 +234,27 @@ class raw_env(EnvRendering, ParallelEnv):
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self._core.started:
             raise RuntimeError("step() before reset(): call reset() first")
-        if self._episode_over or not self.agents:
-            raise RuntimeError("step() after the episode ended: call reset() to start a new one")
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict from agent name to action, got {type(actions).__name__}")
+        over = self._episode_over or not self.agents
+        if over and self.strict:
+            raise RuntimeError("step() after the episode ended: call reset() to start a new one (strict=True)")
         live = set(self.agents)
         missing = [a for a in self.agents if a not in actions]
-        unknown = [a for a in actions if a not in live]
-        if missing or unknown:
+        other = [a for a in actions if a not in self._index]
+        gone = [a for a in actions if a in self._index and a not in live] if self.strict else []
+        if missing or other or gone:
             parts = []
             if missing:
                 parts.append(f"missing actions for {missing}")
-            if unknown:
-                gone = [a for a in unknown if a in self._index]
-                other = [a for a in unknown if a not in self._index]
-                if other:
-                    parts.append(f"unknown agents {other}")
-                if gone:
-                    parts.append(f"agents no longer active {gone}")
+            if other:
+                parts.append(f"unknown agents {other}")
+            if gone:
+                parts.append(f"agents no longer active {gone} (strict=True; the default ignores their actions)")
             raise ValueError("; ".join(parts) + f" (active agents: {self.agents})")
-        u = self._actions(actions)
+        if over:  # PettingZoo's convention (aec_to_parallel): nothing happens, nothing to report
+            return {}, {}, {}, {}, {}
+        u = self._actions(actions)  # reads the active agents' actions only
         if self.max_cycles != self._core.config.max_cycles:  # set as an attribute (parallel_api_test does)
             self._core.config = replace(self._core.config, max_cycles=self.max_cycles)
         res = self._core.decide(u)

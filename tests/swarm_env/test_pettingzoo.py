@@ -38,6 +38,18 @@ def _run(env, seed, action_seed=0, max_steps=10_000):
     return trace
 
 
+def _assert_same_trace(t1, t2):
+    assert len(t1) == len(t2)
+    for a, b in zip(t1, t2):
+        for x, y in zip(a, b):
+            assert x.keys() == y.keys()
+            for k in x:
+                if isinstance(x[k], dict):
+                    assert x[k] == y[k]
+                else:
+                    np.testing.assert_array_equal(np.asarray(x[k]), np.asarray(y[k]))
+
+
 # -- library tests ------------------------------------------------------------------------------
 @pytest.mark.parametrize("mode", ["P0", "P2", "P3"])
 def test_parallel_api(mode):
@@ -72,15 +84,8 @@ def test_registered():
 def test_full_episode_determinism(mode):
     t1 = _run(parallel_env(mode=mode, **FIGHT), seed=3)
     t2 = _run(parallel_env(mode=mode, **FIGHT), seed=3)
-    assert len(t1) == len(t2) == 21
-    for a, b in zip(t1, t2):
-        for x, y in zip(a, b):
-            assert x.keys() == y.keys()
-            for k in x:
-                if isinstance(x[k], dict):
-                    assert x[k] == y[k]
-                else:
-                    np.testing.assert_array_equal(np.asarray(x[k]), np.asarray(y[k]))
+    assert len(t1) == 21
+    _assert_same_trace(t1, t2)
     # another seed gives another episode; reset() without a seed continues the stream
     t3 = _run(parallel_env(mode=mode, **FIGHT), seed=4)
     assert not np.array_equal(t1[0][0]["defender_0"], t3[0][0]["defender_0"])
@@ -111,8 +116,66 @@ def test_truncation_at_t_final_and_short_last_decision():
     assert all(trunc.values()) and not any(term.values())
     assert int(e.simulator.state.step[0]) == 105
     assert info["defender_0"]["t"] == pytest.approx(5.25, abs=1e-4)
+
+
+@pytest.mark.parametrize("extra", [{}, {"defender_0": np.zeros(3)}])
+def test_step_after_end_returns_empty_dicts(extra):
+    """PettingZoo's convention (its aec_to_parallel wrapper); strict=True keeps the error."""
+    e = parallel_env(mode="P2", max_cycles=2)
+    _run(e, seed=0)
+    snap = _snapshot(e)
+    assert e.step(dict(extra)) == ({}, {}, {}, {}, {})
+    assert _same(snap, _snapshot(e)) and e.agents == []
+    with pytest.raises(ValueError, match="attacker_1"):  # a name that never existed is still an error
+        e.step({"attacker_1": np.zeros(3)})
+    e.reset(seed=0)
+    assert len(e.agents) == 5
+    s = parallel_env(mode="P2", max_cycles=2, strict=True)
+    _run(s, seed=0)
     with pytest.raises(RuntimeError, match="ended"):
-        e.step({})
+        s.step(dict(extra))
+
+
+def _run_all_agents(env, seed, departed_action, action_seed=0):
+    """Like :func:`_run`, but every step also sends ``departed_action`` for each departed agent."""
+    rng = np.random.default_rng(action_seed)
+    obs, infos = env.reset(seed=seed)
+    trace = [(obs, infos)]
+    while env.agents:
+        acts = _random_actions(env, rng)
+        acts.update({a: departed_action for a in env.possible_agents if a not in acts})
+        trace.append(env.step(acts))
+    return trace
+
+
+
+@settings(max_examples=10, deadline=None)
+@given(departed=st.one_of(st.sampled_from([None, "abc", math.nan, [0.0, 1.0]]),
+                          st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3, max_size=3)))
+def test_actions_of_departed_agents_ignored(departed):
+    """What TorchRL's PettingZooWrapper(use_mask=True), BenchMARL and AgileRL send after a death:
+    any action of a departed agent (even NaN or misshapen) is dropped, the episode is unchanged."""
+    ref = _run(parallel_env(mode="P0", **FIGHT), seed=3)
+    got = _run_all_agents(parallel_env(mode="P0", **FIGHT), seed=3, departed_action=departed)
+    assert any(len(step[0]) < 5 for step in ref[1:-1]), "the fight should kill a defender mid-episode"
+    _assert_same_trace(ref, got)
+
+
+def test_strict_rejects_actions_of_departed_agents():
+    e = parallel_env(mode="P0", strict=True, **FIGHT)
+    rng = np.random.default_rng(0)
+    e.reset(seed=3)
+    while len(e.agents) == 5:
+        e.step(_random_actions(e, rng))
+    gone = sorted(set(e.possible_agents) - set(e.agents))[0]
+    snap = _snapshot(e)
+    acts = _random_actions(e, rng)
+    acts[gone] = np.zeros(3)
+    with pytest.raises(ValueError, match=f"no longer active.*{gone}.*strict=True"):
+        e.step(acts)
+    assert _same(snap, _snapshot(e))
+    with pytest.raises(TypeError, match="strict"):
+        parallel_env(strict="yes")
 
 
 def test_max_cycles_kwarg_truncates():
@@ -285,6 +348,32 @@ def test_out_of_bounds_clipped(scale, signs):
     o2 = e2.step({k: np.clip(a, -1, 1) for k in e2.agents})[0]
     for k in o1:
         np.testing.assert_array_equal(o1[k], o2[k])
+
+
+@pytest.mark.parametrize("face", ["parallel", "aec", "gym", "vec"])
+def test_unknown_kwarg_in_pythons_wording(face):
+    """TorchRL's GymEnv passes frameskip=1 and retries without it only on Python's own words."""
+    import gymnasium
+
+    from swarm_env.vec_env import make_vec_env
+
+    make = {"parallel": parallel_env, "aec": aec_env, "vec": make_vec_env,
+            "gym": lambda **kw: gymnasium.make("swarm_env/HVUDefense-v0", **kw)}[face]
+    with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'") as err:
+        make(frameskip=1, **SHORT)
+    assert "action_repeat" in str(err.value) and "lambda_a" in str(err.value)  # the known ones
+    with pytest.raises(TypeError, match="unexpected keyword argument 'a_typo' and an unexpected keyword argument 'b_typo'"):
+        make(b_typo=1, a_typo=2)
+
+
+def test_render_fps_one_value():
+    """The class's render_fps is the default decision rate; an instance's is its own."""
+    from swarm_env.gym_env import HVUDefenseGymEnv
+
+    for cls in (hvu_defense_v0.raw_env, HVUDefenseGymEnv):
+        assert cls.metadata["render_fps"] == cls(**SHORT).metadata["render_fps"] == 2  # 1 / (10 * 0.05 s)
+        assert cls(action_repeat=5, **SHORT).metadata["render_fps"] == 4
+        assert cls.metadata["render_fps"] == 2  # the class's dict is not changed by an instance
 
 
 def test_unknown_kwarg_named():
