@@ -34,6 +34,7 @@ __all__ = [
     "difference_matrix",
     "elevate",
     "rest_to_rest",
+    "subdivide",
 ]
 
 
@@ -88,6 +89,26 @@ def elevate(c: np.ndarray | torch.Tensor, times: int = 1, axis: int = -2):
         x = j * prev + (1 - j) * cur
     x = np.moveaxis(x, 0, axis)
     return torch.as_tensor(x, dtype=c.dtype, device=c.device) if is_t else x
+
+
+def subdivide(c: np.ndarray, tau: float, axis: int = -2) -> np.ndarray:
+    """Control points of the same polynomial on [tau, 1], re-parametrised to [0, 1] (de Casteljau).
+
+    ``c`` holds the control points along ``axis``; the result has the same shape. The curve is
+    unchanged: s_new(u) = s(tau + u (1 - tau)). Used to shift a plan in time (re-planning warm
+    starts from the rest of the previous plan).
+    """
+    if not 0.0 <= tau <= 1.0:
+        raise ValueError(f"tau must lie in [0, 1], got {tau}")
+    x = np.moveaxis(np.asarray(c, dtype=np.float64), axis, 0)
+    n = x.shape[0] - 1
+    out = np.empty_like(x)
+    level = x
+    out[n] = x[n]
+    for r in range(1, n + 1):  # level r has n - r + 1 points; its last is R_{n-r}
+        level = (1.0 - tau) * level[:-1] + tau * level[1:]
+        out[n - r] = level[-1]
+    return np.moveaxis(out, 0, axis)
 
 
 def rest_to_rest(start: np.ndarray, end: np.ndarray, n: int, arrive: int | None = None) -> np.ndarray:

@@ -91,3 +91,33 @@ def uniform(
     if dtype == torch.float64:
         return bits.to(torch.float64) * (1.0 / 4294967296.0)
     return (bits >> 8).to(dtype) * (1.0 / 16777216.0)
+
+
+# -- layout seed sets ---------------------------------------------------------------------------
+# Seeds of initial layouts fall in disjoint ranges by purpose, so that a held-out evaluation never
+# sees a layout that a robust plan or a learned policy was fitted on: optimisation and training
+# draw from [TRAINING_LAYOUT_BASE, HELDOUT_LAYOUT_BASE), held-out evaluations from
+# [HELDOUT_LAYOUT_BASE, ...). The paper's fixed-layout setting uses small seeds (layout seed 0).
+TRAINING_LAYOUT_BASE = 1_000
+HELDOUT_LAYOUT_BASE = 1_000_000
+
+
+def training_layout_seeds(n: int, offset: int = 0) -> list[int]:
+    """``n`` layout seeds for fitting (robust plans, training), disjoint from the held-out ones."""
+    if n < 0 or offset < 0:
+        raise ValueError(f"n and offset must be >= 0, got n={n}, offset={offset}")
+    first = TRAINING_LAYOUT_BASE + offset * 10_000
+    if first + n > HELDOUT_LAYOUT_BASE:
+        raise ValueError(f"training layout seeds would reach the held-out range (n={n}, offset={offset})")
+    return list(range(first, first + n))
+
+
+def heldout_layout_seeds(n: int) -> list[int]:
+    """The first ``n`` held-out layout seeds (never used for fitting anything)."""
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    return list(range(HELDOUT_LAYOUT_BASE, HELDOUT_LAYOUT_BASE + n))
+
+
+def is_heldout_layout(seed: int) -> bool:
+    return seed >= HELDOUT_LAYOUT_BASE

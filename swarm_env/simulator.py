@@ -108,6 +108,11 @@ class Rollout:
         hvu_log_q: (T+1, B) accumulated log Q_0 (differentiable; the hazard is its negative).
         attacker_pos, defender_pos: (T+1, B, N|M, 3) when recorded, else None.
         final: the state at the end.
+        hvu_log_hazard: (T+1, B) log of the HVU's accumulated hazard -log Q_0(t), computed in log
+            space for every distance (:func:`swarm_env.physics.log_hazards`; finite and with a
+            gradient where Q_0 is 1 to the last bit), when asked with ``log_hazard=True``, else None.
+        attacker_log_hazard: (B, N) log of each attacker's accumulated hazard -log Q^A_i at the
+            end, likewise.
     """
 
     t: torch.Tensor
@@ -118,6 +123,8 @@ class Rollout:
     attacker_pos: torch.Tensor | None
     defender_pos: torch.Tensor | None
     final: SimState
+    hvu_log_hazard: torch.Tensor | None = None
+    attacker_log_hazard: torch.Tensor | None = None
 
 
 class Simulator:
@@ -553,6 +560,7 @@ class Simulator:
         record_positions: bool = False,
         reset: bool = False,
         seed: int | Sequence[int] | None = None,
+        log_hazard: bool = False,
     ) -> Rollout:
         """Run on from the current state and record the history.
 
@@ -567,7 +575,13 @@ class Simulator:
             n_steps: steps to take; default to t_final (or ``len(defender_pos) - 1``).
             record_positions: also record attacker and defender positions.
             reset: call ``reset(seed)`` first.
+            log_hazard: also accumulate the HVU's and the attackers' hazards in log space
+                (``Rollout.hvu_log_hazard``, ``attacker_log_hazard``), exact and differentiable for
+                every distance, at the price of one more pass over the attacker-defender pairs per
+                step (P1, P2, P3 only: the objective of the gradient-based optimisers).
         """
+        if log_hazard and self.mode == "P0":
+            raise ValueError("log_hazard=True needs a deterministic mode (P1, P2, P3): P0's hazards are 0 or infinite")
         if reset or self._state is None:
             self.reset(seed)
             if controller is not None and hasattr(controller, "reset"):
@@ -601,7 +615,16 @@ class Simulator:
         pos_a, pos_d = ([st.attacker_pos], [st.defender_pos]) if record_positions else (None, None)
         ev = self._eval
         t0 = st.t[0]
+        haz_hvu: list[torch.Tensor] = []
+        haz_att: list[torch.Tensor] = []
         for j in range(1, n_steps + 1):
+            if log_hazard:  # rates on the state at t_k, like the factors of this step
+                _, _, e_att, e_def = self._weights(st)
+                lh, la = physics.log_hazards(self.params, st.attacker_pos, st.defender_pos, st.hvu_pos, e_att, e_def)
+                if self.mode == "P3":  # dropped attackers are not fired at: their hazard freezes
+                    la = torch.where(st.attacker_alive, la, physics.LOG_ZERO)
+                haz_hvu.append(lh)
+                haz_att.append(la)
             if defender_pos is not None:
                 st, ev = self._advance(st, ev, None, traj[j], None if vel is None else vel[j])
             elif open_loop:
@@ -617,6 +640,12 @@ class Simulator:
                 pos_d.append(st.defender_pos)
         self._state, self._eval = st, ev
         t = t0 + self.dt * torch.arange(n_steps + 1, dtype=self.dtype, device=self.device)
+        log_h0 = log_ha = None
+        if log_hazard:  # the accumulated hazards of this rollout (from its start), in log space
+            zero = torch.full_like(rec["hvu_log_q"][0], physics.LOG_ZERO)
+            log_h0 = torch.logcumsumexp(torch.stack([zero, *haz_hvu]), 0)
+            log_ha = (torch.logsumexp(torch.stack(haz_att), 0) if haz_att
+                      else torch.full_like(st.attacker_q, physics.LOG_ZERO))
         return Rollout(
             t=t,
             hvu_q=torch.stack(rec["hvu_q"]),
@@ -626,6 +655,8 @@ class Simulator:
             attacker_pos=torch.stack(pos_a) if record_positions else None,
             defender_pos=torch.stack(pos_d) if record_positions else None,
             final=st,
+            hvu_log_hazard=log_h0,
+            attacker_log_hazard=log_ha,
         )
 
 

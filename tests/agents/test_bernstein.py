@@ -134,3 +134,24 @@ def test_save_load_roundtrip(tmp_path) -> None:
     tr.save(tmp_path / "t.npz")
     back = BernsteinTrajectory.load(tmp_path / "t.npz")
     assert torch.equal(back.control_points, c) and back.t_final == 12.5 and back.meta["layout_seed"] == 7
+
+
+def test_batched_projection_equals_bvls_on_random_polytopes() -> None:
+    from scipy.optimize import lsq_linear
+
+    rng = np.random.default_rng(5)
+    n, u_max = 15, 1.0
+    fixed = np.stack([rng.normal(size=(7, 4, 3)) * 5] * 2, axis=2)  # (7, 4, 2, 3): 7 plans x 4 defenders
+    fixed[..., 1, :] += rng.normal(size=(7, 4, 3)) * 0.5  # non-zero initial velocities
+    proj = TrajectoryProjection(n, 37.0, u_max, None, fixed)
+    y = fixed[..., 1:2, :] + rng.normal(size=(7, 4, n - 1, 3)) * 20
+    x = proj(y)
+    assert x.shape == y.shape and proj.violation(x) <= 1e-9
+    # against scipy's BVLS, polytope by polytope
+    acc_fixed = proj.accel(np.zeros_like(y))  # b: the fixed points' share of the accelerations
+    for p, k, c in [(0, 0, 0), (3, 2, 1), (6, 3, 2), (5, 1, 0)]:
+        b = acc_fixed[p, k, :, c]
+        res = lsq_linear(proj.L_inv, y[p, k, :, c] + proj.L_inv @ b, bounds=(-proj.u_max, proj.u_max), method="bvls",
+                         tol=1e-12)
+        ref = proj.L_inv @ (res.x - b)
+        assert np.allclose(x[p, k, :, c], ref, atol=1e-7 * (1 + np.abs(ref).max())), (p, k, c)

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 import yaml
 
+from agents.optimizer import OBJECTIVES
 from swarm_env import load_scenario
 
 NAME = "optimize"
@@ -46,9 +47,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--starts", default="heuristic,stationary", help="comma-separated starts, in order")
     p.add_argument("--lr", type=float, default=0.3, help="initial step (position units)")
     p.add_argument("--lr-final", type=float, default=0.03, help="final step (cosine decay)")
-    p.add_argument("--w-attackers", type=float, default=0.0, help="weight of the attackers' summed survival")
-    p.add_argument("--w-defenders", type=float, default=0.0, help="weight of the defenders lost")
-    p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    p.add_argument("--objective", default="log_hazard", choices=list(OBJECTIVES),
+                   help="log_hazard (default): log H0 - w_att log(expected attackers destroyed), exact in log "
+                        "space, keeps a gradient where the HVU is already 'safe in the model'; hazard: the previous "
+                        "H0 = -log Q0 + w_att sum Q^A (see agents/optimizer.py)")
+    p.add_argument("--w-attackers", type=float, default=None,
+                   help="weight of the attackers' term (default: 1 for log_hazard, 0 for hazard)")
+    p.add_argument("--w-defenders", type=float, default=0.0, help="weight of the defenders lost (default 0)")
+    p.add_argument("--layouts", type=int, default=1,
+                   help="K > 1: one robust plan for the mean objective over K attacker layouts (the layout seed's "
+                        "and K - 1 sampled training layouts; default 1)")
+    p.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="precision (default float32)")
     p.add_argument("--time-limit", type=float, default=None, help="seconds; stop iterating after this")
     p.add_argument("--checkpoint-every", type=int, default=5)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -82,14 +91,21 @@ def write_figures(res, out: Path, title: str = "") -> dict[str, str]:
     plt.close(fig)
     plot_survival({f"stationary ({obj.mode})": survival_curves(h_sta), f"optimised ({obj.mode})": survival_curves(h_opt)},
                   out / "survival.png", title=title or f"{obj.scenario.name}: survival in {obj.mode}")
-    fig, ax = plt.subplots(figsize=(6, 3.8))
+    from matplotlib.ticker import MaxNLocator
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
     starts = sorted({h["start"] for h in res.history})
+    log_obj = obj.objective == "log_hazard"
     for s in starts:
         hs = [h for h in res.history if h["start"] == s]
-        ax.plot([h["it"] for h in hs], [max(h["objective"], 1e-300) for h in hs], label=s)
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("objective J (hazard -log Q0 + weights)")
+        ys = [h["objective"] for h in hs] if log_obj else [max(h["objective"], 1e-300) for h in hs]
+        ax.plot([h["it"] for h in hs], ys, marker="o", ms=2.5, label=f"start: {s}")
+    if not log_obj:
+        ax.set_yscale("log")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("Adam iteration")
+    ax.set_ylabel("J = log H0 - w_att log D" if log_obj else "J = H0 + w_att sum Q^A (log scale)")
+    ax.set_title(f"{obj.scenario.name}: objective ({obj.objective}, {obj.mode}) by iteration")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -103,7 +119,10 @@ def results_dict(res) -> dict[str, Any]:
     return dict(
         scenario=res.objective.scenario.name, mode=res.objective.mode, order=tr.order,
         layout_seed=res.objective.layout_seed,
-        objective=res.info["objective"], hazard=res.info["hazard"], one_minus_q0=res.info["one_minus_q0"],
+        objective_name=res.objective.objective, w_attackers=res.objective.w_attackers,
+        layouts=res.objective.attacker_layouts,
+        objective=res.info["objective"], hazard=res.info["hazard"], log10_hazard=res.info["log10_hazard"],
+        one_minus_q0=res.info["one_minus_q0"],
         attackers_destroyed=res.info["attackers_destroyed"], defenders_lost=res.info["defenders_lost"],
         max_abs_accel_control_point=tr.max_abs_accel_cp(), u_max=res.objective.scenario.defender_max_accel,
         wall_s=res.wall_s, n_rollouts=res.objective.n_evals, starts=res.starts, history=res.history,
@@ -122,8 +141,8 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
     cfg = OptimizeConfig(scenario=args.scenario, mode=args.mode, order=args.order, layout_seed=args.layout_seed,
                          iters=args.iters, stationary_iters=args.stationary_iters,
                          starts=tuple(s.strip() for s in args.starts.split(",") if s.strip()), lr=args.lr,
-                         lr_final=args.lr_final, w_attackers=args.w_attackers, w_defenders=args.w_defenders,
-                         dtype=args.dtype, checkpoint_every=args.checkpoint_every, time_limit=args.time_limit,
+                         lr_final=args.lr_final, objective=args.objective, w_attackers=args.w_attackers,
+                         w_defenders=args.w_defenders, layouts=args.layouts, dtype=args.dtype, checkpoint_every=args.checkpoint_every, time_limit=args.time_limit,
                          overrides=overrides)
     out = Path(args.out)
     config = {"optimize": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
@@ -142,6 +161,6 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
 def run(args: argparse.Namespace) -> int:
     _res, results = run_optimisation(args)
     print(f"{results['scenario']} {results['mode']}: 1 - Q0(tf) = {results['one_minus_q0']:.4g} "
-          f"(hazard {results['hazard']:.4g}), max |u| control point {results['max_abs_accel_control_point']:.3g} "
+          f"(log10 hazard {results['log10_hazard']:.4g}), max |u| control point {results['max_abs_accel_control_point']:.3g} "
           f"<= {results['u_max']:g}, {results['wall_s']:.0f} s -> {Path(args.out) / 'trajectory.npz'}")
     return 0

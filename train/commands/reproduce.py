@@ -43,7 +43,8 @@ def _opt_args(args, scenario: str, mode: str, out: Path, overrides: list[str]) -
     return argparse.Namespace(
         scenario=scenario, mode=mode, order=args.order, out=str(out), layout_seed=args.layout_seed,
         iters=args.iters, stationary_iters=args.stationary_iters, starts="heuristic,stationary", lr=0.3,
-        lr_final=0.03, w_attackers=0.0, w_defenders=0.0, dtype="float32", time_limit=args.time_limit,
+        lr_final=0.03, objective="log_hazard", w_attackers=None, w_defenders=0.0, layouts=1, dtype="float32",
+        time_limit=args.time_limit,
         checkpoint_every=5, resume=False, set=overrides, threads=None, no_progress=args.no_progress)
 
 
