@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -28,7 +29,7 @@ import torch
 from swarm_env import Rollout, Scenario, Simulator, initial_layout, load_scenario
 from swarm_env.stats import SurvivalCurves, mean_interval, survival_curves, wilson_interval
 
-__all__ = ["evaluate_controller", "summary"]
+__all__ = ["evaluate_controller", "layout_set", "summary"]
 
 
 def evaluate_controller(
@@ -41,6 +42,7 @@ def evaluate_controller(
     *,
     dtype: torch.dtype = torch.float32,
     record_positions: bool = False,
+    attacker_layouts: Sequence[int] | None = None,
 ) -> dict[str, Any]:
     """Roll ``controller`` out in ``runs`` engagements (one batch) and summarise.
 
@@ -55,6 +57,14 @@ def evaluate_controller(
         layout_seed: one shared initial layout (``initial_layout(scenario, layout_seed)``), or None.
         dtype: simulator precision.
         record_positions: also return the positions (kept only for realisation 0, as numpy).
+        attacker_layouts: a layout set: L seeds of attacker layouts (e.g. the held-out
+            :func:`swarm_env.rng.heldout_layout_seeds`), each against the defenders of
+            ``layout_seed`` (our deployment is fixed, the swarm is not), ``runs`` realisations
+            each: engagement ``l * runs + r`` is layout l's r-th realisation. The P0 draws depend
+            only on ``seed``, so two controllers see the same layouts and draws (paired). The
+            result gains ``layouts`` and ``hvu_survival_by_layout``; ``hvu_survival`` pools the
+            L x runs engagements (Wilson), ``hvu_survival_layout_mean`` is the mean over layouts
+            with a normal 95 % interval over the L layout means (layouts as the random effect).
 
     Returns:
         A dict: ``scenario``, ``mode``, ``runs``, ``seed``, ``layout_seed``, ``hvu_survival``,
@@ -72,10 +82,22 @@ def evaluate_controller(
         raise ValueError(f"runs must be a positive integer, got {runs!r}")
     runs = int(runs)
     sc = sc.replace(mode=mode)
-    batch = runs if (mode == "P0" or layout_seed is None) else 1
+    per_layout = runs if mode == "P0" else 1
+    if attacker_layouts is not None:
+        attacker_layouts = [int(s) for s in attacker_layouts]
+        if not attacker_layouts:
+            raise ValueError("attacker_layouts: give at least one layout seed")
+        if layout_seed is None:
+            raise ValueError("attacker_layouts needs a layout_seed (whose defenders face every attacker layout)")
+        batch = per_layout * len(attacker_layouts)
+    else:
+        batch = runs if (mode == "P0" or layout_seed is None) else 1
     t0 = time.perf_counter()
     sim = Simulator(sc, batch_size=batch, seed=seed, dtype=dtype)
-    if layout_seed is not None:
+    if attacker_layouts is not None:
+        att, dfd = layout_set(sc, layout_seed, attacker_layouts, per_layout, dtype)
+        sim.reset(attacker_pos=att, defender_pos=dfd)
+    elif layout_seed is not None:
         att, dfd = initial_layout(sc, layout_seed, dtype=dtype)
         sim.reset(attacker_pos=att, defender_pos=dfd)
     else:
@@ -87,6 +109,15 @@ def evaluate_controller(
     wall = time.perf_counter() - t0
     out = _summarise(hist, sc, mode, batch, seed, layout_seed)
     out["wall_s"] = wall
+    if attacker_layouts is not None:
+        by = hist.hvu_q[-1].double().cpu().numpy().reshape(len(attacker_layouts), per_layout).mean(1)
+        out["layouts"] = attacker_layouts
+        out["runs_per_layout"] = per_layout
+        out["hvu_survival_by_layout"] = [float(v) for v in by]
+        out["hvu_survival_layout_mean"] = _interval(*mean_interval(by))
+    cost = getattr(controller, "cost_summary", None)
+    if callable(cost):
+        out["controller_cost"] = cost()
     if record_positions:
         out["positions"] = dict(
             attacker_pos=hist.attacker_pos[:, 0].double().numpy(), defender_pos=hist.defender_pos[:, 0].double().numpy(),
@@ -94,6 +125,18 @@ def evaluate_controller(
             hvu_pos=hist.final.hvu_pos[0].double().numpy(),
         )
     return out
+
+
+def layout_set(sc: Scenario, layout_seed: int, attacker_layouts: Sequence[int], runs: int = 1,
+               dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    """Initial positions of a layout set: (L * runs, N, 3) attackers, (M, 3) defenders.
+
+    Attackers of layout l come from ``initial_layout(sc, attacker_layouts[l])``, repeated ``runs``
+    times; the defenders are ``layout_seed``'s in every engagement.
+    """
+    _, dfd = initial_layout(sc, layout_seed, dtype=dtype)
+    att = torch.stack([initial_layout(sc, s, dtype=dtype)[0] for s in attacker_layouts])
+    return att.repeat_interleave(runs, dim=0), dfd
 
 
 def _interval(mean: float, lo: float, hi: float) -> dict[str, float]:

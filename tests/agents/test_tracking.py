@@ -1,0 +1,112 @@
+"""Plan tracking and receding-horizon re-planning (agents.tracking, agents.mpc)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from agents import resolve_controller
+from agents.bernstein import BernsteinTrajectory
+from agents.mpc import RecedingHorizonController
+from agents.optimizer import TrajectoryObjective, heuristic_guesses
+from agents.tracking import PlanTracker
+from agents.trajectory import TrajectoryController
+from swarm_env import Simulator, initial_layout, load_scenario
+
+SHORT = dict(t_final=12.0, attacker_distance=16.0)
+
+
+def _plan(sc, seed: int = 0, order: int = 8) -> BernsteinTrajectory:
+    _, dfd = initial_layout(sc, seed, dtype=torch.float64)
+    guesses = dict(heuristic_guesses(sc, dfd.numpy(), order))
+    return BernsteinTrajectory(torch.as_tensor(guesses["shell r=3 arrive=4"]), sc.t_final)
+
+
+def _run(sc, ctrl, batch: int = 1, seed: int = 0):
+    sim = Simulator(sc, batch, seed=seed, dtype=torch.float64)
+    att, dfd = initial_layout(sc, 0, dtype=torch.float64)
+    sim.reset(attacker_pos=att, defender_pos=dfd)
+    ctrl.reset(sim)
+    with torch.no_grad():
+        return sim.rollout(ctrl, record_positions=True)
+
+
+@pytest.mark.parametrize("mode", ["P1", "P2"])
+def test_tracking_reproduces_the_open_loop_rollout_where_nothing_deviates(mode: str) -> None:
+    # tolerance: the trapezoid rule's drift is O(dt^2) per unit time and the feedback removes it;
+    # stated as 1e-3 in position and 1e-4 in every survival probability
+    sc = load_scenario("small_20v5", mode=mode, **SHORT)
+    plan = _plan(sc)
+    h_open = _run(sc, TrajectoryController(plan))
+    h_track = _run(sc, PlanTracker(plan))
+    assert float((h_open.defender_pos - h_track.defender_pos).abs().max()) < 1e-3
+    for name in ("hvu_q", "attacker_q", "defender_q"):
+        assert float((getattr(h_open, name) - getattr(h_track, name)).abs().max()) < 1e-4, name
+    assert float(h_open.attacker_q[-1].min()) < 0.999  # the defenders do fight: a real comparison
+
+
+def test_tracking_pulls_a_perturbed_start_onto_the_plan_within_the_box() -> None:
+    sc = load_scenario("small_20v5", mode="P1", **SHORT)
+    plan = _plan(sc)
+    sim = Simulator(sc, 2, seed=0, dtype=torch.float64)
+    _, dfd = initial_layout(sc, 0, dtype=torch.float64)
+    sim.reset(defender_pos=dfd + torch.tensor([1.5, -1.0, 0.5], dtype=torch.float64))
+    ctrl = PlanTracker(plan, check_start=False)
+    ctrl.reset(sim)
+    gaps = []
+    for _ in range(sc.n_steps):
+        u = ctrl(sim.state)
+        assert float(u.abs().max()) <= sc.defender_max_accel + 1e-12
+        sim.step(u)
+        s_star, _ = ctrl.targets(float(sim.state.t[0]))
+        gaps.append(float((sim.state.defender_pos - s_star).norm(dim=-1).max()))
+    assert gaps[0] > 1.0 and gaps[-1] < 0.05 * gaps[0], (gaps[0], gaps[-1])
+
+
+def test_tracker_refuses_a_plan_made_for_another_layout() -> None:
+    sc = load_scenario("small_20v5", mode="P1", **SHORT)
+    plan = _plan(sc, seed=0)
+    sim = Simulator(sc, 1, seed=0)
+    sim.reset(defender_pos=initial_layout(sc, 5)[1])
+    with pytest.raises(ValueError, match="check_start=False"):
+        PlanTracker(plan).reset(sim)
+
+
+def test_replan_is_continuous_batched_and_never_worse_in_the_model() -> None:
+    sc = load_scenario("small_20v5", mode="P0", **SHORT)
+    plan = _plan(sc)
+    ctrl = RecedingHorizonController(plan, replan_every=3.0, iters=2, lr=0.2)
+    sim = Simulator(sc, 4, seed=0, dtype=torch.float64)
+    att, dfd = initial_layout(sc, 0, dtype=torch.float64)
+    sim.reset(attacker_pos=att, defender_pos=dfd)
+    ctrl.reset(sim)
+    for _ in range(round(3.0 / sc.dt)):
+        sim.step(ctrl(sim.state))
+    st = sim.state
+    u = ctrl(st)  # t = 3: the re-plan happens here, for all 4 engagements at once
+    assert len(ctrl.stats) == 1 and ctrl.stats[0]["batch"] == 4 and u.shape == (4, 5, 3)
+    assert ctrl.stats[0]["objective_after"] <= ctrl.stats[0]["objective_before"] + 1e-9
+    s_star, w_star = ctrl.tracker.targets(3.0)
+    assert torch.allclose(s_star, st.defender_pos, atol=1e-9) and torch.allclose(w_star, st.defender_vel, atol=1e-9)
+    cp = ctrl.tracker.control_points.double()
+    acc = torch.einsum("ij,bmjc->bmic", torch.as_tensor(np.diff(np.eye(cp.shape[2]), 2, axis=0)), cp)
+    acc = acc * (cp.shape[2] - 1) * (cp.shape[2] - 2) / (sc.t_final - 3.0) ** 2
+    assert float(acc.abs().max()) <= sc.defender_max_accel * (1 + 1e-9)  # the bound holds for all t
+    # a model objective built from one engagement alone gives that engagement's plan (not serial,
+    # but independent: batching changes nothing)
+    obj = TrajectoryObjective.from_state(sc, st.index(1), "P2", order=plan.order, dtype=torch.float64)
+    assert obj.batch_size == 1
+
+
+def test_specs_resolve_plan_and_mpc_with_options(tmp_path) -> None:
+    sc = load_scenario("small_20v5", **SHORT)
+    path = _plan(sc).save(tmp_path / "trajectory.npz")
+    assert isinstance(resolve_controller(f"plan:{path}", sc), PlanTracker)
+    ctrl = resolve_controller(f"mpc:{tmp_path}?replan_every=2.5&iters=1", sc)
+    assert isinstance(ctrl, RecedingHorizonController) and ctrl.replan_every == 2.5 and ctrl.iters == 1
+    assert isinstance(resolve_controller("mpc?iters=0", sc), RecedingHorizonController)
+    with pytest.raises(ValueError, match="unknown option"):
+        resolve_controller(f"mpc:{path}?replan=2", sc)
+    with pytest.raises(FileNotFoundError, match="no trajectory"):
+        resolve_controller(f"plan:{tmp_path / 'missing.npz'}", sc)
