@@ -1,20 +1,30 @@
-"""``swarm render``: write an animation (GIF, or MP4 with an mp4 writer) of one engagement.
+"""``swarm render``: write an animation (GIF, or MP4 with an mp4 writer) or an interactive 3-D HTML
+replay of one engagement.
 
 Example::
 
     swarm render --scenario small_20v5 --mode P2 --controller stationary --out episode.gif
+    swarm render --scenario small_20v5 --mode P0 --controller greedy --out replay.html
+
+The format is ``--format`` or, without it, the suffix of ``--out``; it is checked (and the writer
+looked up) before anything is simulated. The HTML replay (:mod:`swarm_env.replay`) is one
+self-contained file: the plotly.js bundle is embedded, so it opens without a network.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import sys
+from pathlib import Path
 from typing import Any
 
 import torch
 
 NAME = "render"
-HELP = "Write an animation (.gif, or .mp4 when an mp4 writer is installed) of one engagement under a controller."
+HELP = ("Write an animation (.gif, or .mp4 when an mp4 writer is installed) or an interactive 3-D HTML replay of one "
+        "engagement under a controller.")
+FORMATS = ("gif", "mp4", "html")
 
 
 class RandomController:
@@ -38,8 +48,9 @@ class RandomController:
         return (u * self._u_max).to(state.defender_pos.dtype)
 
 
-def resolve_controller(name: str, seed: int = 0) -> Any:
-    """A controller by name: ``agents.resolve_controller`` when the project has it, else built-ins."""
+def resolve_controller(name: str, seed: int = 0, scenario: Any = None) -> Any:
+    """A controller from a spec: ``agents.resolve_controller`` (names, trajectory files, run folders),
+    else the built-ins here (``random``)."""
     import agents
     from agents.base import StationaryController
 
@@ -47,7 +58,7 @@ def resolve_controller(name: str, seed: int = 0) -> Any:
     resolver = getattr(agents, "resolve_controller", None)
     if resolver is not None:
         try:
-            return resolver(name)
+            return resolver(name, scenario)
         except (LookupError, ValueError) as exc:
             if name not in builtin:
                 raise ValueError(f"unknown controller {name!r}: {exc}") from None
@@ -59,41 +70,102 @@ def resolve_controller(name: str, seed: int = 0) -> Any:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="small_20v5", help="scenario name or YAML path (default small_20v5)")
     parser.add_argument("--mode", default=None, choices=["P0", "P1", "P2", "P3"], help="mode (default the scenario's)")
-    parser.add_argument("--controller", default="stationary", help="controller name (stationary, random, ...)")
+    parser.add_argument("--controller", default="stationary",
+                        help="controller: a name (stationary, greedy, screen, random, ...), a trajectory file or a run folder")
     parser.add_argument("--seed", type=int, default=0, help="engagement seed (layout and P0 draws)")
-    parser.add_argument("--out", default="episode.gif", help="output file: .gif, or .mp4 with imageio-ffmpeg / av")
+    parser.add_argument("--out", default=None, help="output file: .gif, .mp4 (with imageio-ffmpeg / av) or .html "
+                        "(default episode.<format>)")
+    parser.add_argument("--format", default=None, choices=FORMATS, help="output format (default: from the --out suffix, else gif)")
     parser.add_argument("--fps", type=float, default=10.0, help="frames per second of the animation")
     parser.add_argument("--frame-every", type=int, default=10, help="physics steps between frames (default 10 = 0.5 s)")
+    parser.add_argument("--max-frames", type=int, default=150, help="html: at most this many frames (default 150)")
+    parser.add_argument("--trail", type=int, default=6, help="html: trails reach back this many frames (default 6)")
     parser.add_argument("--t-final", type=float, default=None, help="override the scenario's t_final")
-    parser.add_argument("--size", type=int, nargs=2, default=[360, 680], metavar=("H", "W"), help="frame size in pixels")
+    parser.add_argument("--size", type=int, nargs=2, default=[360, 680], metavar=("H", "W"),
+                        help="gif / mp4: frame size in pixels")
+
+
+def output_format(args: argparse.Namespace) -> tuple[str, Path]:
+    """The format and output path of a call, checked before any simulation.
+
+    Raises:
+        ValueError: an unknown or contradicting suffix, or no writer installed for the format
+            (the message says what to install).
+    """
+    out = Path(args.out) if args.out is not None else None
+    suffix = out.suffix.lower().lstrip(".") if out is not None else ""
+    fmt = args.format
+    if fmt is None:
+        if out is None:
+            fmt = "gif"
+        elif suffix in FORMATS:
+            fmt = suffix
+        else:
+            raise ValueError(f"cannot tell the format of --out {args.out!r}: name a .gif, .mp4 or .html file, or give --format")
+    elif out is not None and suffix != fmt:
+        raise ValueError(f"--format {fmt} does not match --out {args.out!r}: name the file .{fmt}")
+    if out is None:
+        out = Path(f"episode.{fmt}")
+    if fmt == "mp4":
+        from swarm_env.render import mp4_available
+
+        if not mp4_available():
+            raise ValueError("writing .mp4 needs an mp4 writer: pip install imageio-ffmpeg (or av); or use --format gif or html")
+    elif fmt == "html" and importlib.util.find_spec("plotly") is None:
+        raise ValueError("writing .html needs plotly: pip install 'plotly>=5'; or use --format gif")
+    return fmt, out
 
 
 def run(args: argparse.Namespace) -> int:
     from swarm_env import Simulator, load_scenario
-    from swarm_env.render import Renderer, write_animation
 
     if args.frame_every < 1:
         raise ValueError(f"--frame-every must be >= 1, got {args.frame_every}")
+    if args.max_frames < 2:
+        raise ValueError(f"--max-frames must be >= 2, got {args.max_frames}")
+    if args.trail < 0:
+        raise ValueError(f"--trail must be >= 0, got {args.trail}")
+    fmt, out = output_format(args)
     overrides: dict[str, Any] = {}
     if args.mode is not None:
         overrides["mode"] = args.mode
     if args.t_final is not None:
         overrides["t_final"] = args.t_final
     sc = load_scenario(args.scenario, **overrides)
-    controller = resolve_controller(args.controller, seed=args.seed)
+    controller = resolve_controller(args.controller, seed=args.seed, scenario=sc)
     sim = Simulator(sc, batch_size=1, seed=[args.seed])
     state = sim.reset()
     if hasattr(controller, "reset"):
         controller.reset(sim)
-    renderer = Renderer(sc, size=tuple(args.size))
     title = f"{sc.name}  {sc.mode}  {args.controller}"
+    if fmt == "html":
+        from swarm_env.replay import write_replay
+
+        with torch.no_grad():
+            hist = sim.rollout(controller, record_positions=True)
+        max_frames = min(args.max_frames, sc.n_steps // args.frame_every + 1)
+        path = write_replay(hist, sc, out, title=title, max_frames=max(2, max_frames), trail=args.trail)
+        state = hist.final
+        what = f"{path.stat().st_size / 1e6:.1f} MB"
+    else:
+        path, n_frames = _write_frames(sim, state, controller, sc, args, out, title)
+        state = sim.state
+        what = f"{n_frames} frames"
+    print(f"wrote {path} ({what}; HVU Q(t_f) = {float(state.hvu_q[0]):.4f})", file=sys.stdout)
+    return 0
+
+
+def _write_frames(sim: Any, state: Any, controller: Any, sc: Any, args: argparse.Namespace, out: Path,
+                  title: str) -> tuple[Path, int]:
+    """Step the engagement, drawing a frame every ``--frame-every`` steps; write the animation."""
+    from swarm_env.render import Renderer, write_animation
+
+    renderer = Renderer(sc, size=tuple(args.size))
     frames = [renderer(state, title=title)]
     open_loop = bool(getattr(controller, "open_loop", False))
     for k in range(1, sc.n_steps + 1):
-        out = controller(state)
-        state = sim.step(defender_pos=out) if open_loop else sim.step(out)
+        u = controller(state)
+        state = sim.step(defender_pos=u) if open_loop else sim.step(u)
         if k % args.frame_every == 0 or k == sc.n_steps:
             frames.append(renderer(state, title=title))
-    path = write_animation(frames, args.out, fps=args.fps)
-    print(f"wrote {path} ({len(frames)} frames; HVU Q(t_f) = {float(state.hvu_q[0]):.4f})", file=sys.stdout)
-    return 0
+    return write_animation(frames, out, fps=args.fps), len(frames)
