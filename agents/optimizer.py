@@ -439,11 +439,12 @@ class TrajectoryObjective:
 
     def evaluate(self, x: np.ndarray, grad: bool = False) -> tuple[np.ndarray, np.ndarray | None, list[dict]]:
         """J of each problem (P,), dJ/dx (x's shape, float64) when ``grad``, and per-problem infos."""
-        if grad:
-            x_t = torch.as_tensor(np.asarray(x), dtype=self.dtype, device=self.sim.device).clone().requires_grad_(True)
-            h = self._run(x_t)
-            losses = self._losses(h)
-            losses.sum().backward()
+        if grad:  # enable_grad: a controller re-planning inside an evaluation's no_grad rollout
+            with torch.enable_grad():
+                x_t = torch.as_tensor(np.asarray(x), dtype=self.dtype, device=self.sim.device).clone().requires_grad_(True)
+                h = self._run(x_t)
+                losses = self._losses(h)
+                losses.sum().backward()
             g = x_t.grad.detach().double().cpu().numpy()
         else:
             with torch.no_grad():

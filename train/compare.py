@@ -1,19 +1,33 @@
 """Comparison of every controller kind under the same P0 Monte Carlo (``swarm compare``).
 
 A comparison config (``configs/experiments/*.yaml``) names a scenario, the evaluation
-(mode, runs, seed, layout seed) and a list of controllers. Each controller entry is one of
+(mode, runs, seed, layout seed, and optionally a held-out layout set) and a list of controllers.
+Each controller entry is one of
 
 * ``spec: NAME_OR_PATH`` — a registered name (``stationary``, ``greedy``, ``screen``), a
-  trajectory file, or a training run folder / model file (:func:`agents.resolve_controller`);
+  trajectory file, ``plan:PATH`` (tracking), ``mpc[:PATH]`` (re-planning), or a training run
+  folder / model file (:func:`agents.resolve_controller`). ``@LABEL`` inside a spec stands for
+  the artefact another (earlier) entry built, e.g. ``mpc:@Bernstein (P2)?iters=3``;
 * ``optimize: {mode: P2, iters: 60, ...}`` — a Bernstein optimisation (:mod:`agents.optimizer`)
-  run for the comparison's layout, cached in ``OUT/artifacts/<slug>/trajectory.npz``;
+  run for the comparison's layout, cached in ``OUT/artifacts/<slug>/trajectory.npz``; with
+  ``layouts: K`` a robust plan over K training layouts (optimised once). In the held-out setting
+  an entry without ``layouts`` is optimised per held-out layout (all layouts in one batch,
+  :func:`agents.optimizer.optimize_layouts`, cached in ``plans.npz``);
 * ``train: {config: ppo_shared_small, set: [...]}`` — a ``swarm train`` run, cached in
   ``OUT/artifacts/<slug>/``.
 
-Cached artefacts are reused when the command is run again on the same folder (an interrupted
-comparison resumes; an interrupted training run resumes from its checkpoint). Every
-controller is evaluated by :func:`train.evaluation.evaluate_controller` with the same seed and
-layout: the comparison is paired (the same initial positions and the same random numbers).
+Two settings. The fixed layout (the paper's): ``runs`` P0 realisations of ``layout_seed``.
+Held-out layouts (``heldout_layouts: L``): the attackers of L held-out layout seeds
+(:func:`swarm_env.rng.heldout_layout_seeds`, never used to fit anything) against the defenders
+of ``layout_seed``, ``runs`` P0 draws each. Every controller is evaluated by
+:func:`train.evaluation.evaluate_controller` with the same seed and layouts: the comparison is
+paired (the same initial positions and the same random numbers). Each row carries the compute
+the controller spent: its one-time build, its per-layout build (a per-layout optimisation), and
+its online compute per engagement (re-planning).
+
+Every spec is checked before anything is built or evaluated; cached artefacts are reused when
+the command is run again on the same folder (an interrupted comparison resumes; an interrupted
+training run resumes from its checkpoint).
 """
 
 from __future__ import annotations
@@ -64,6 +78,8 @@ class CompareConfig(BaseModel):
     runs: int = Field(200, ge=1)
     seed: int = Field(0, ge=0)
     layout_seed: int = Field(0, ge=0)
+    heldout_layouts: int = Field(0, ge=0)  # L > 0: the held-out setting (runs = draws per layout)
+    dtype: Literal["float32", "float64"] = "float32"
     controllers: list[ControllerEntry]
     optimize_defaults: dict[str, Any] = {}  # applied to every optimize entry (e.g. a smaller budget)
     train_set: list[str] = []  # --set items applied to every train entry (e.g. total_timesteps=2e4)
@@ -74,7 +90,18 @@ class CompareConfig(BaseModel):
         labels = [c.label for c in self.controllers]
         if len(set(labels)) != len(labels):
             raise ValueError(f"controllers: labels must be unique, got {labels}")
+        for i, c in enumerate(self.controllers):
+            for ref in _refs(c.spec):
+                if ref not in labels[:i]:
+                    raise ValueError(f"controller {c.label!r}: spec refers to @{ref}, which is not an earlier "
+                                     f"entry's label (earlier: {labels[:i]})")
         return self
+
+    @property
+    def attacker_layouts(self) -> list[int] | None:
+        from swarm_env.rng import heldout_layout_seeds
+
+        return heldout_layout_seeds(self.heldout_layouts) if self.heldout_layouts else None
 
 
 def load_compare_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: list[str] | None = None) -> CompareConfig:
@@ -88,6 +115,84 @@ def load_compare_config(spec: str | os.PathLike[str] | dict[str, Any], overrides
 
 def _slug(label: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", label.lower()).strip("_")
+
+
+_REF = re.compile(r"@([^?@]+?)(?=\?|$)")
+
+
+def _refs(spec: str | None) -> list[str]:
+    """Labels referred to as ``@LABEL`` in a spec (up to a ``?`` or the end)."""
+    return [m.strip() for m in _REF.findall(spec or "")]
+
+
+def _substitute(spec: str, built: dict[str, str]) -> str:
+    return _REF.sub(lambda m: built[m.group(1).strip()], spec)
+
+
+def check_specs(cfg: CompareConfig) -> None:
+    """Resolve every plain spec (and parse every spec with references) before anything runs."""
+    from agents import resolve_controller
+    from agents.registry import split_options
+
+    scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+    errors = []
+    for c in cfg.controllers:
+        if c.spec is None:
+            continue
+        try:
+            if _refs(c.spec):
+                split_options(c.spec)
+            else:
+                resolve_controller(c.spec, scenario)
+        except (ValueError, FileNotFoundError) as exc:
+            errors.append(f"controller {c.label!r}: {exc}")
+    if errors:
+        raise ConfigError("invalid controller spec(s), nothing was run:\n  " + "\n  ".join(errors))
+
+
+def _optimized_per_layout(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> tuple[Any, dict]:
+    """Per-layout plans for the held-out set (one batched optimisation), as one controller."""
+    import numpy as np
+    import torch
+
+    from agents.bernstein import basis
+    from agents.optimizer import optimize_layouts
+    from agents.trajectory import TrajectoryController
+
+    target = folder / "plans.npz"
+    layouts = cfg.attacker_layouts
+    sc = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+    if target.exists():
+        log(f"  {entry.label}: reusing {target}")
+        with np.load(target, allow_pickle=False) as z:
+            cp, per_layout_s, cached = z["control_points"], float(z["wall_s_per_layout"]), z["layouts"].tolist()
+        if cached != layouts:
+            raise ConfigError(f"{target} holds plans for other layouts ({len(cached)} from seed {cached[0]}): "
+                              "delete it or use another --out")
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
+        opts = {**cfg.optimize_defaults, **(entry.optimize or {})}
+        allowed = {"mode", "order", "iters", "lr", "lr_final", "objective", "w_attackers", "w_defenders", "dtype"}
+        bad = sorted(set(opts) - allowed)
+        if bad:
+            raise ConfigError(f"controller {entry.label!r}: optimize takes {sorted(allowed)} per layout, got {bad}")
+        res = optimize_layouts(sc, layouts, layout_seed=cfg.layout_seed, progress=True, **opts)
+        cp, per_layout_s = res["control_points"], res["wall_s_per_layout"]
+        import io
+
+        from .runs import atomic_write_bytes
+
+        buf = io.BytesIO()
+        np.savez(buf, control_points=cp, layouts=np.asarray(layouts), wall_s_per_layout=np.asarray(per_layout_s),
+                 t_final=np.asarray(sc.t_final))
+        atomic_write_bytes(target, buf.getvalue())
+        write_json(folder / "optimize.json", {k: v for k, v in res.items() if k != "control_points"})
+    # positions on the grid for every engagement: layout l's plan repeated for its runs draws
+    t = np.arange(sc.n_steps + 1) * sc.dt / sc.t_final
+    grid = np.einsum("tj,lmjc->tlmc", basis(cp.shape[2] - 1, np.clip(t, 0, 1)), cp)
+    grid = np.repeat(grid, cfg.runs if cfg.mode == "P0" else 1, axis=1)
+    ctrl = TrajectoryController(torch.as_tensor(grid, dtype=torch.float64 if cfg.dtype == "float64" else torch.float32))
+    return ctrl, dict(source=str(target), per_layout_build_s=per_layout_s)
 
 
 def _optimized(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> str:
@@ -125,48 +230,78 @@ def _trained(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> s
 
 def run_comparison(cfg: CompareConfig, out: str | Path, log=print) -> dict[str, Any]:
     """Build (or reuse) every controller, evaluate all on the same draws, write table and figure."""
+    import torch
+
     from agents import resolve_controller
     from swarm_env.plots import plot_comparison
 
     from .evaluation import evaluate_controller, summary
 
+    check_specs(cfg)
     out = Path(out)
     make_run_dir(out, {"compare": cfg.model_dump()}, seed=cfg.seed)
     scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+    layouts = cfg.attacker_layouts
+    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
     rows: list[dict[str, Any]] = []
+    built: dict[str, str] = {}
     for entry in cfg.controllers:
         folder = out / "artifacts" / _slug(entry.label)
         t0 = time.perf_counter()
-        if entry.optimize is not None:
+        extra: dict[str, Any] = {}
+        ctrl = None
+        per_layout = layouts is not None and entry.optimize is not None and "layouts" not in entry.optimize
+        if per_layout:
+            ctrl, extra = _optimized_per_layout(entry, cfg, folder, log)
+            spec = extra.pop("source")
+        elif entry.optimize is not None:
             spec = _optimized(entry, cfg, folder, log)
         elif entry.train is not None:
             spec = _trained(entry, cfg, folder, log)
         else:
-            spec = entry.spec
+            spec = _substitute(entry.spec, built)
+        built[entry.label] = spec
         build_s = time.perf_counter() - t0
-        ctrl = resolve_controller(spec, scenario)
-        res = evaluate_controller(ctrl, scenario, mode=cfg.mode, runs=cfg.runs, seed=cfg.seed, layout_seed=cfg.layout_seed)
-        row = {"label": entry.label, "source": spec, "build_s": build_s, **summary(res, curves=False)}
+        if ctrl is None:
+            ctrl = resolve_controller(spec, scenario)
+        res = evaluate_controller(ctrl, scenario, mode=cfg.mode, runs=cfg.runs, seed=cfg.seed,
+                                  layout_seed=cfg.layout_seed, dtype=dtype, attacker_layouts=layouts)
+        cost = res.get("controller_cost", {})
+        row = {"label": entry.label, "source": spec, "build_s": 0.0 if per_layout else build_s,
+               "per_layout_build_s": extra.get("per_layout_build_s", 0.0),
+               "online_s_per_engagement": cost.get("replan_s_per_engagement", 0.0),
+               **summary(res, curves=False)}
         rows.append(row)
         h = row["hvu_survival"]
         log(f"  {entry.label:<24} HVU survival {h['mean']:.3f} [{h['lo']:.3f}, {h['hi']:.3f}]")
         write_json(out / "comparison.json", {"config": cfg.model_dump(), "rows": rows})
     md = comparison_markdown(rows, cfg)
     atomic_write_text(out / "comparison.md", md)
-    plot_comparison(rows, out / "comparison.png",
-                    title=f"{scenario.name}: {cfg.mode} over {cfg.runs} runs (seed {cfg.seed}, layout {cfg.layout_seed})")
+    where = (f"{cfg.heldout_layouts} held-out layouts x {cfg.runs} runs" if layouts
+             else f"{cfg.runs} runs (seed {cfg.seed}, layout {cfg.layout_seed})")
+    plot_comparison(rows, out / "comparison.png", title=f"{scenario.name}: {cfg.mode} over {where}")
     log("\n" + md)
     return {"rows": rows, "markdown": md}
 
 
 def comparison_markdown(rows: list[dict[str, Any]], cfg: CompareConfig) -> str:
-    head = ("| controller | HVU survival at t_f (95 % CI) | attackers destroyed | defenders lost |\n"
-            "|---|---|---|---|\n")
-
     def iv(d: dict[str, float], fmt: str) -> str:
         return f"{d['mean']:{fmt}} [{d['lo']:{fmt}}, {d['hi']:{fmt}}]"
 
+    def secs(v: float) -> str:
+        return "-" if not v else (f"{v:.0f}" if v >= 10 else f"{v:.2g}")
+
+    head = ("| controller | HVU survival at t_f (95 % CI) | attackers destroyed | defenders lost | "
+            "build, once (s) | build per layout (s) | online per engagement (s) |\n|---|---|---|---|---|---|---|\n")
     body = "".join(f"| {r['label']} | {iv(r['hvu_survival'], '.3f')} | {iv(r['attackers_destroyed'], '.2f')} | "
-                   f"{iv(r['defenders_lost'], '.2f')} |\n" for r in rows)
-    return (f"{cfg.scenario} ({cfg.mode}, {cfg.runs} runs, seed {cfg.seed}, layout seed {cfg.layout_seed}; "
-            f"paired: same layout and draws for every controller)\n\n" + head + body)
+                   f"{iv(r['defenders_lost'], '.2f')} | {secs(r.get('build_s', 0.0))} | "
+                   f"{secs(r.get('per_layout_build_s', 0.0))} | {secs(r.get('online_s_per_engagement', 0.0))} |\n"
+                   for r in rows)
+    if cfg.heldout_layouts:
+        where = (f"{cfg.heldout_layouts} held-out attacker layouts x {cfg.runs} runs against the defenders of layout "
+                 f"seed {cfg.layout_seed}; seed {cfg.seed}; paired: same layouts and draws for every controller; "
+                 "interval: Wilson over all engagements")
+    else:
+        where = (f"{cfg.runs} runs, seed {cfg.seed}, layout seed {cfg.layout_seed}; paired: same layout and draws for "
+                 "every controller")
+    return f"{cfg.scenario} ({cfg.mode}, {where})\n\n" + head + body
