@@ -6,14 +6,17 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= runs/demo
+# the wheel smoke test: built into build/wheel, installed into the fresh venv build/wheel-venv
+WHEEL_DIR  := build/wheel
+WHEEL_VENV := build/wheel-venv
 
-.PHONY: install demo test test-all lint bench clean
+.PHONY: install demo test test-all lint bench clean wheel-smoke chromium bench-venvs
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[dev,ray]'
+	$(BIN)/python -m pip install --quiet torch==2.13.0 -e '.[dev,ray,integrations]'
 	@touch $(STAMP)
 
 install: $(STAMP)
@@ -21,12 +24,45 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/swarm demo --out $(OUT)
 
-test: $(STAMP)
+# ruff, the test suite (the `integrations` group with the real client libraries included),
+# then a wheel installed into a fresh venv and used from outside the checkout
+test: $(STAMP) chromium
 	$(BIN)/python -m ruff check .
 	$(BIN)/python -m pytest -q
+	$(MAKE) --no-print-directory wheel-smoke
 
-test-all: $(STAMP)
+test-all: $(STAMP) chromium
 	$(BIN)/python -m pytest -q -m ""
+
+# Debian's chromium for the headless-browser test of the HTML replay (quietly; skipped where
+# there is no apt-get or no permission, the test then skips)
+chromium:
+	@test -x /usr/bin/chromium || ! command -v apt-get >/dev/null || \
+	  { apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || \
+	  echo "chromium not installed (apt-get failed): the browser test will skip"
+
+# A plain (non-editable) install, as a new user gets it: build the wheel, install it with torch's
+# CPU wheel (pinned, from disk) into a fresh venv, run tests/integrations/wheel_smoke.py from an
+# empty folder outside the checkout. Fast: the venv gets no pip of its own (.venv's pip installs
+# into it) and nothing is byte-compiled ahead.
+wheel-smoke: $(STAMP)
+	rm -rf build/lib build/bdist.* $(WHEEL_DIR) $(WHEEL_VENV)
+	$(BIN)/python -m pip wheel --quiet --no-deps --no-build-isolation -w $(WHEEL_DIR) .
+	$(PYTHON) -m venv --without-pip $(WHEEL_VENV)
+	$(BIN)/python -m pip --python $(WHEEL_VENV)/bin/python install --quiet --no-compile torch==2.13.0 $(WHEEL_DIR)/*.whl
+	@tmp=$$(mktemp -d) && cd $$tmp && \
+	  $(CURDIR)/$(WHEEL_VENV)/bin/python - $(CURDIR) < $(CURDIR)/tests/integrations/wheel_smoke.py; \
+	  rc=$$?; rm -rf $$tmp; exit $$rc
+
+# the separate venvs of the benchmarks' peers (never project dependencies): mpe2 in .venv-bench
+# (it sees the project's packages through a .pth), VMAS (legacy gym) in .venv-vmas
+bench-venvs: $(STAMP)
+	@test -x .venv-bench/bin/python || $(PYTHON) -m venv .venv-bench
+	$(BIN)/python -c "import site; print(site.getsitepackages()[0])" > \
+	  $$(.venv-bench/bin/python -c "import site; print(site.getsitepackages()[0])")/main_venv.pth
+	.venv-bench/bin/python -m pip install --quiet mpe2
+	@test -x .venv-vmas/bin/python || $(PYTHON) -m venv .venv-vmas
+	.venv-vmas/bin/python -m pip install --quiet torch==2.13.0 vmas
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .
@@ -35,4 +71,4 @@ bench: $(STAMP)
 	$(BIN)/swarm bench sim
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .ruff_cache
+	rm -rf $(VENV) runs build .pytest_cache .ruff_cache

@@ -17,6 +17,7 @@ are accepted as numbers.
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import os
 from pathlib import Path
@@ -30,6 +31,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "available_scenarios",
+    "config_root",
     "load_scenario",
     "scenario_dir",
 ]
@@ -220,12 +222,27 @@ def _build(data: dict[str, Any], source: str) -> Scenario:
         raise ScenarioError(_format_errors(exc, source)) from None
 
 
+def config_root() -> Path:
+    """Folder of the shipped named configs (``scenarios/``, ``train/``, ``experiments/``).
+
+    The copy inside the installed package, ``swarm_env/configs`` (a wheel or a non-editable
+    install ships the repository's ``configs/`` there as package data, see ``setup.py``), found
+    through :mod:`importlib.resources`; else the checkout's ``configs/`` next to the package (a
+    clone or an editable install, where the repository's folder is the only copy).
+    """
+    shipped = importlib.resources.files("swarm_env") / "configs"
+    if shipped.is_dir():
+        return Path(str(shipped))
+    return Path(__file__).resolve().parent.parent / "configs"
+
+
 def scenario_dir() -> Path:
-    """Folder of the named scenarios: ``$SWARM_SCENARIO_DIR`` or the repository's ``configs/scenarios``."""
+    """Folder of the named scenarios: ``$SWARM_SCENARIO_DIR`` (a user's own folder of YAMLs) or
+    the shipped ``scenarios/`` of :func:`config_root`."""
     env = os.environ.get("SWARM_SCENARIO_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent.parent / "configs" / "scenarios"
+    return config_root() / "scenarios"
 
 
 def available_scenarios() -> list[str]:

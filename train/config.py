@@ -33,6 +33,7 @@ import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from swarm_env import ScenarioError, load_scenario
+from swarm_env.scenario import config_root
 
 __all__ = ["ConfigError", "TrainConfig", "algo_class", "apply_overrides", "load_train_config", "read_config"]
 
@@ -235,7 +236,10 @@ def _format(exc: ValidationError, source: str) -> str:
 
 
 def config_dir() -> Path:
-    return Path(os.environ.get("SWARM_CONFIG_DIR", Path(__file__).resolve().parent.parent / "configs"))
+    """Folder of the named configs: ``$SWARM_CONFIG_DIR`` (a user's own, with ``train/`` and
+    ``experiments/`` inside) or the shipped ones (:func:`swarm_env.scenario.config_root`)."""
+    env = os.environ.get("SWARM_CONFIG_DIR")
+    return Path(env) if env else config_root()
 
 
 def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind: str,
