@@ -196,3 +196,24 @@ def build_objective_for_test(cfg):
     from agents.optimizer import build_objective
 
     return build_objective(cfg)
+
+
+def test_adam_undoes_a_step_over_a_cliff_and_halves_its_step() -> None:
+    from agents.optimizer import AdamState, adam_iterations
+
+    class Cliff:  # J = -x below x = 1, then a cliff: the minimiser is just short of the edge
+        shared = True
+
+        def projection(self, x):
+            return x
+
+        def evaluate(self, x, grad=False):
+            v = float(x.sum())
+            j = np.array([-v if v < 1.0 else 100.0])
+            return j, -np.ones_like(x), [dict(objective=float(j[0]))]
+
+    x0 = np.zeros((1, 1, 1))
+    obj = Cliff()
+    st = adam_iterations(obj, AdamState.start(x0, *obj.evaluate(x0)[::2]), 40, 0.3, 0.3)
+    assert st.rejected >= 1 and st.lr_scale[0] < 1.0
+    assert -1.0 < st.best_loss[0] <= -0.85  # it crept up to the edge instead of living past it
