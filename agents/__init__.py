@@ -27,10 +27,10 @@ register_name("screen", lambda scenario: ScreenFormation())
 
 @register_resolver
 def _trained_policy(spec: str, scenario):
-    """A ``swarm train`` run folder, or a model ``.zip`` inside one."""
+    """A ``swarm train`` run folder, or its ``policy.pt`` (or ``model.zip``: read as its sibling policy.pt)."""
     from .policy import PolicyController, is_run_folder
 
     p = Path(spec)
-    if not p.exists() or not (p.suffix == ".zip" or p.is_dir()) or not is_run_folder(p):
+    if not p.exists() or not (p.suffix in (".zip", ".pt") or p.is_dir()) or not is_run_folder(p):
         return None
     return PolicyController.load(p)

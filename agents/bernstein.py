@@ -216,11 +216,14 @@ class BernsteinTrajectory:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> BernsteinTrajectory:
-        with np.load(Path(path), allow_pickle=False) as z:
-            if "control_points" not in z:
-                raise ValueError(f"{path}: not a Bernstein trajectory file (no 'control_points')")
+        from swarm_env.validation import read_npz
+
+        z = read_npz(path, ("control_points", "t_final"), "a Bernstein trajectory file (written by `swarm optimize`)")
+        try:
             meta = json.loads(str(z["meta"])) if "meta" in z else {}
             return cls(torch.as_tensor(z["control_points"]), float(z["t_final"]), meta)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: not a valid Bernstein trajectory file ({exc})") from None
 
 
 def _jsonable(o: Any) -> Any:

@@ -7,14 +7,19 @@ builders as the environments, the absorbing zero observation for dead defenders,
 VecNormalize statistics), queries the policy deterministically once per decision and holds
 the action for ``action_repeat`` physics steps.
 
-A training run folder (``swarm train``) holds ``config.yaml`` (the training config),
-``model.zip`` / ``best_model.zip`` and ``vecnormalize.pkl`` / ``best_vecnormalize.pkl``;
-:meth:`PolicyController.load` takes the folder or a model file inside it.
+A training run folder (``swarm train``) holds ``config.yaml`` (the training config), the
+project's own files ``policy.pt`` / ``best_policy.pt`` (the policy's weights and spaces: tensors
+only, read with ``torch.load(weights_only=True)``) and ``vecnormalize.npz`` /
+``best_vecnormalize.npz`` (the normalisation statistics: plain arrays, read with
+``allow_pickle=False``), and, for SB3 users (rl-zoo3, ``PPO.load``), ``model.zip`` /
+``best_model.zip``. :meth:`PolicyController.load` takes the folder or a file inside it and
+rebuilds the SB3 policy from ``config.yaml``: it never opens an SB3 zip unless told to
+(``trust_sb3_zip=True``), because an SB3 zip is a third-party format whose cloudpickle payload
+runs code when it is loaded.
 """
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 from typing import Any
 
@@ -24,22 +29,115 @@ import yaml
 
 from swarm_env import SimState, Simulator
 from swarm_env.observations import ObservationSpec, defender_observations, global_state
+from swarm_env.validation import read_npz
 
-__all__ = ["PolicyController", "is_run_folder"]
+__all__ = ["PolicyController", "build_sb3_policy", "is_run_folder", "load_normalization", "load_policy_file",
+           "sb3_policy_kwargs"]
+
+POLICY_FORMAT = "swarm-engage policy v1"
+#: what the ``--help`` of every command taking a run folder says about SB3 zips
+SB3_ZIP_NOTE = ("a `swarm train` run folder is loaded from its own policy.pt and vecnormalize.npz; an SB3 model.zip "
+                "is a third-party format whose pickled payload can run code, and is never opened")
+NORM_FORMAT = "swarm-engage vecnormalize v1"
+_NORM_KEYS = ("obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_count", "clip_obs", "clip_reward",
+              "gamma", "epsilon", "norm_obs", "norm_reward")
 
 
 def is_run_folder(path: str | Path) -> bool:
     p = Path(path)
     if p.is_file():
         p = p.parent
-    return (p / "config.yaml").exists() and any((p / f).exists() for f in ("model.zip", "best_model.zip"))
+    return (p / "config.yaml").exists() and any(
+        (p / f).exists() for f in ("policy.pt", "best_policy.pt", "model.zip", "best_model.zip"))
+
+
+# -- the project's own files (no code runs when they are read) -----------------------------------
+def sb3_policy_kwargs(cfg: Any) -> dict[str, Any]:
+    """The ``policy_kwargs`` of a training config's SB3 policy (``cfg``: a TrainConfig)."""
+    act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[cfg.policy.activation]
+    pk: dict[str, Any] = {"net_arch": list(cfg.policy.net_arch), "activation_fn": act}
+    if cfg.policy.log_std_init is not None and cfg.algo == "ppo":
+        pk["log_std_init"] = cfg.policy.log_std_init
+    return pk
+
+
+def build_sb3_policy(cfg: Any, observation_space: Any, action_space: Any) -> Any:
+    """The (untrained) SB3 ``MlpPolicy`` a training config builds, without an algorithm or env."""
+    from train.config import algo_class
+
+    cls = algo_class(cfg.algo)
+    kwargs = sb3_policy_kwargs(cfg)
+    if cfg.algo != "td3":  # PPO and SAC pass use_sde to their policy
+        kwargs["use_sde"] = bool(cfg.algo_kwargs.get("use_sde", False))
+    return cls.policy_aliases["MlpPolicy"](observation_space, action_space, lambda _: 0.0, **kwargs)
+
+
+def _box(low: torch.Tensor, high: torch.Tensor) -> Any:
+    from gymnasium import spaces
+
+    return spaces.Box(low.numpy(), high.numpy(), dtype=low.numpy().dtype)
+
+
+def load_policy_file(path: str | Path, cfg: Any) -> Any:
+    """The SB3 policy saved in ``path`` (``policy.pt``, written by ``swarm train``), rebuilt from ``cfg``.
+
+    Read with ``torch.load(weights_only=True)``: tensors and plain containers only, never code.
+    """
+    path = Path(path)
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a truncated file, or one holding anything but tensors
+        raise ValueError(f"{path}: not a policy file written by `swarm train` ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path}: not a policy file written by `swarm train` (format {POLICY_FORMAT!r})")
+    if data.get("algo") != cfg.algo:
+        raise ValueError(f"{path}: a {data.get('algo')} policy, but config.yaml says algo={cfg.algo}")
+    try:
+        policy = build_sb3_policy(cfg, _box(data["observation_low"], data["observation_high"]),
+                                  _box(data["action_low"], data["action_high"]))
+        policy.load_state_dict(data["state_dict"])
+    except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: does not match the architecture of config.yaml ({str(exc).splitlines()[0]})") from None
+    policy.set_training_mode(False)
+    return policy
+
+
+def load_normalization(path: str | Path) -> dict[str, Any]:
+    """VecNormalize statistics from ``path`` (``vecnormalize.npz``, written by ``swarm train``).
+
+    Returns ``obs_mean``, ``obs_var``, ``obs_count``, ``ret_mean``, ``ret_var``, ``ret_count`` (arrays
+    / floats) and the settings ``clip_obs``, ``clip_reward``, ``gamma``, ``epsilon``, ``norm_obs``,
+    ``norm_reward``. Read with ``allow_pickle=False``.
+    """
+    path = Path(path)
+    if path.suffix == ".pkl":
+        raise ValueError(f"{path}: pickled VecNormalize statistics (an older swarm-engage) are not loaded, because "
+                         "unpickling runs code; retrain, or convert them yourself if you trust the file")
+    data = read_npz(path, ("format", *_NORM_KEYS), "VecNormalize statistics written by `swarm train`")
+    if str(data["format"]) != NORM_FORMAT:
+        raise ValueError(f"{path}: not VecNormalize statistics written by `swarm train` (format {data['format']})")
+    out: dict[str, Any] = {k: data[k].astype(np.float64) for k in ("obs_mean", "obs_var", "ret_mean", "ret_var")}
+    for k in ("obs_count", "ret_count", "clip_obs", "clip_reward", "gamma", "epsilon"):
+        out[k] = float(data[k])
+    out["norm_obs"], out["norm_reward"] = bool(data["norm_obs"]), bool(data["norm_reward"])
+    if not all(np.isfinite(v).all() for v in out.values()) or (out["obs_var"] < 0).any():
+        raise ValueError(f"{path}: VecNormalize statistics hold NaN, infinite or negative variances")
+    return out
+
+
+class _RunningStats:
+    """The ``mean`` / ``var`` / ``count`` of VecNormalize's RunningMeanStd, as read from a file."""
+
+    def __init__(self, mean: np.ndarray, var: np.ndarray, count: float) -> None:
+        self.mean, self.var, self.count = mean, var, count
 
 
 class PolicyController:
     """A trained SB3 policy driving every defender of a batch.
 
     Args:
-        model: a trained SB3 algorithm (PPO, SAC, TD3).
+        model: a trained SB3 algorithm (PPO, SAC, TD3) or its policy: anything with SB3's
+            ``predict(obs, deterministic=True)`` and ``observation_space``.
         layout: "shared" (one policy per defender observation) or "centralised" (global state).
         k_attackers, k_defenders, obs_clip: the observation options it was trained with.
         action_repeat: physics steps per decision (None: a decision every 0.5 s).
@@ -74,8 +172,15 @@ class PolicyController:
 
     # -- construction from a run ---------------------------------------------------------------
     @classmethod
-    def load(cls, path: str | Path, best: bool = True, name: str | None = None) -> PolicyController:
-        """Load from a run folder (or a model file in one); ``best`` prefers ``best_model.zip``."""
+    def load(cls, path: str | Path, best: bool = True, name: str | None = None, *,
+             trust_sb3_zip: bool = False) -> PolicyController:
+        """Load from a run folder (or a file in one); ``best`` prefers ``best_policy.pt``.
+
+        Only the project's own files are read (``policy.pt``, ``vecnormalize.npz``: no code runs).
+        A path to ``model.zip`` / ``best_model.zip`` loads its sibling ``policy.pt`` /
+        ``best_policy.pt``; the zip itself (SB3's format, whose cloudpickle payload runs code when
+        loaded) is opened only with ``trust_sb3_zip=True``, for a zip from a source you trust.
+        """
         from train.config import TrainConfig, algo_class
 
         p = Path(path)
@@ -85,26 +190,31 @@ class PolicyController:
         raw = yaml.safe_load((folder / "config.yaml").read_text())
         cfg = TrainConfig(**raw.get("train", raw))
         if p.is_file():
-            model_file = p
-            stem = p.stem.removesuffix("model").removesuffix("_")
-            norm_file = folder / (f"{stem}_vecnormalize.pkl" if stem else "vecnormalize.pkl")
+            tail = next((t for t in ("model.zip", "policy.pt") if p.name.endswith(t)), None)
+            if tail is None:
+                raise ValueError(f"{p}: give a run folder or its policy.pt / best_policy.pt (or model.zip)")
+            prefix = p.name[: -len(tail)]
         else:
-            prefix = "best_" if best and (folder / "best_model.zip").exists() else ""
-            model_file = folder / f"{prefix}model.zip"
-            norm_file = folder / f"{prefix}vecnormalize.pkl"
-        if not model_file.exists():
-            raise FileNotFoundError(f"{model_file} does not exist")
-        try:
-            model = algo_class(cfg.algo).load(str(model_file), device="cpu")
-        except Exception as exc:  # a truncated or foreign zip
-            raise ValueError(f"{model_file}: cannot load a {cfg.algo.upper()} model ({exc})") from exc
-        obs_rms = None
-        if cfg.normalize.obs and norm_file.exists():
+            prefix = "best_" if best and (folder / "best_policy.pt").exists() else ""
+        policy_file, norm_file = folder / f"{prefix}policy.pt", folder / f"{prefix}vecnormalize.npz"
+        if p.is_file() and p.suffix == ".zip" and trust_sb3_zip:
             try:
-                with open(norm_file, "rb") as fh:
-                    obs_rms = pickle.load(fh).obs_rms
-            except Exception as exc:
-                raise ValueError(f"{norm_file}: corrupt VecNormalize statistics ({exc})") from exc
+                model = algo_class(cfg.algo).load(str(p), device="cpu")
+            except Exception as exc:  # a truncated or foreign zip
+                raise ValueError(f"{p}: cannot load a {cfg.algo.upper()} model ({exc})") from exc
+        elif policy_file.exists():
+            model = load_policy_file(policy_file, cfg)
+        else:
+            zips = [z.name for z in (p, folder / f"{prefix}model.zip") if z.suffix == ".zip" and z.exists()]
+            hint = (f"; {zips[0]} is an SB3 zip, a third-party format that can run code when loaded: it is opened "
+                    "only with PolicyController.load(..., trust_sb3_zip=True)") if zips else ""
+            raise FileNotFoundError(f"{policy_file} does not exist{hint}")
+        obs_rms = None
+        if cfg.normalize.obs:
+            if not norm_file.exists():
+                raise FileNotFoundError(f"{norm_file} does not exist (the run normalises observations)")
+            stats = load_normalization(norm_file)
+            obs_rms = _RunningStats(stats["obs_mean"], stats["obs_var"], stats["obs_count"])
         return cls(model, layout=cfg.layout, k_attackers=cfg.env.k_attackers, k_defenders=cfg.env.k_defenders,
                    obs_clip=cfg.env.obs_clip, action_repeat=cfg.env.action_repeat, obs_rms=obs_rms,
                    clip_obs=cfg.normalize.clip_obs, name=name or f"{cfg.algo} {cfg.layout}",

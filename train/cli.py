@@ -9,12 +9,11 @@ write results.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import pkgutil
 import sys
 from collections.abc import Sequence
-
-from swarm_env import ScenarioError
 
 from . import commands
 
@@ -43,13 +42,46 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
     return parser, mods
 
 
+def error_message(exc: BaseException) -> str | None:
+    """The one-line (or, for a list of invalid fields, one-block) message of a user error, or None
+    for an exception that is a bug and keeps its traceback.
+
+    User errors: invalid values (ScenarioError, ConfigError and every ValueError), missing, unreadable
+    or misplaced files and a full disk (OSError), invalid YAML, damaged archives.
+    """
+    import zipfile
+
+    import yaml
+
+    if isinstance(exc, ValueError):  # ScenarioError, ConfigError included
+        return str(exc)
+    if isinstance(exc, OSError):
+        if exc.errno is None:  # raised by the project with its own message
+            return str(exc)
+        where = f"{exc.filename}: " if exc.filename else ""
+        if exc.errno == errno.ENOSPC:
+            return (f"{where}no space left on device: free some space and run the command again (files are written "
+                    "atomically, so every finished file is intact; train, sweep and optimize runs resume)")
+        if isinstance(exc, IsADirectoryError):
+            return f"{where}is a directory, expected a file"
+        return f"{where}{exc.strerror or exc}"
+    if isinstance(exc, yaml.YAMLError):
+        return "not valid YAML (a config file or a --set value): " + " ".join(str(exc).split())
+    if isinstance(exc, (zipfile.BadZipFile, EOFError)):
+        return f"a damaged or truncated file ({type(exc).__name__}: {exc})"
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser, mods = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(mods[args.command].run(args) or 0)
-    except (ScenarioError, ValueError, FileNotFoundError) as exc:
-        print(f"swarm {args.command}: error: {exc}", file=sys.stderr)
+    except Exception as exc:
+        msg = error_message(exc)
+        if msg is None:
+            raise
+        print(f"swarm {args.command}: error: {msg}", file=sys.stderr)
         return 2
 
 

@@ -7,6 +7,7 @@ project, git commit when available) and the results (JSON, PNG, checkpoints).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -20,7 +21,8 @@ from typing import Any
 
 import yaml
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "make_run_dir", "run_name", "versions", "write_json"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "clean_stale_tmp", "lock_run_dir", "make_run_dir", "run_name",
+           "versions", "write_json"]
 
 
 def run_name(scenario: str, experiment: str, seed: int | None) -> str:
@@ -59,6 +61,40 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def clean_stale_tmp(folder: str | os.PathLike[str]) -> list[Path]:
+    """Remove the temporary files (``.NAME.*.tmp``) that a killed :func:`atomic_write_bytes` left in
+    ``folder`` and its subfolders; returns them. Call it only while holding :func:`lock_run_dir`
+    (a running writer's temporary file would go too)."""
+    stale = [p for p in Path(folder).rglob(".*.tmp") if p.is_file()]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
+@contextlib.contextmanager
+def lock_run_dir(out: str | os.PathLike[str], what: str, lock_name: str = ".lock"):
+    """Hold an exclusive lock on the run folder ``out`` (created if missing) for the block.
+
+    The lock is an ``flock`` on ``out/lock_name``: the operating system releases it when the
+    holder exits, ``kill -9`` included, so a stale lock file never blocks a later run. A second
+    holder fails at once with a ValueError naming the folder (``what``: "sweep", "training run").
+    """
+    import fcntl
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    fh = open(out / lock_name, "w")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"{out}: another {what} is writing to this folder (wait for it to finish, or use "
+                             "another --out)") from None
+        yield out
+    finally:
+        fh.close()
 
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:

@@ -95,7 +95,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from swarm_env import Scenario, ScenarioError, load_scenario
 
 from .config import ConfigError, read_config
-from .runs import make_run_dir
+from .runs import lock_run_dir, make_run_dir
 
 __all__ = [
     "METRIC_COLUMNS",
@@ -705,9 +705,38 @@ def read_results(path: str | Path, latest: bool = True) -> list[dict[str, Any]]:
 
 
 # -- backends ------------------------------------------------------------------------------------
-def _init_worker(threads: int) -> None:
+def _die_with_parent(parent: int) -> None:
+    """End this worker process when the driver ``parent`` dies, ``kill -9`` included.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` makes the kernel kill the worker as its parent
+    goes. Everywhere (and should the parent thread that forked it end first): a daemon thread
+    polls the parent pid once a second and exits the process when the worker has been re-parented.
+    """
+    import threading
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the driver died before the line above
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="swarm-sweep-parent-watchdog", daemon=True).start()
+
+
+def _init_worker(threads: int, parent: int | None = None) -> None:
     import torch
 
+    if parent is not None:
+        _die_with_parent(parent)
     torch.set_num_threads(threads)
 
 
@@ -730,7 +759,7 @@ def run_local(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], Non
     threads = max((int(j.get("threads", 1)) for j in jobs), default=1)
     while queue:
         pool = ProcessPoolExecutor(max_workers=min(workers, len(queue)), mp_context=ctx, initializer=_init_worker,
-                                   initargs=(threads,))
+                                   initargs=(threads, os.getpid()))
         running: dict[Any, dict[str, Any]] = {}
         broken = False
         try:
@@ -840,20 +869,31 @@ def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None]
 
 
 # -- the sweep -----------------------------------------------------------------------------------
-@contextlib.contextmanager
-def _lock(out: Path):
-    import fcntl
+_DEFINITION = ("seed", "replicates", "seeding", "base", "variants", "grid", "points")
 
-    out.mkdir(parents=True, exist_ok=True)
-    fh = open(out / ".sweep.lock", "w")
+
+def _check_same_definition(cfg: SweepConfig, out: Path) -> None:
+    """Refuse a sweep whose jobs differ from the sweep already in ``out`` (nothing written yet).
+
+    The job-defining fields are compared with the folder's ``config.yaml``; the name, summary and
+    execution settings (workers, retries) may change between runs of the same sweep.
+    """
+    import yaml
+
+    cfg_file = out / "config.yaml"
+    if not cfg_file.exists():
+        return
     try:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ValueError(f"{out}: another sweep is writing to this folder") from None
-        yield
-    finally:
-        fh.close()
+        old = (yaml.safe_load(cfg_file.read_text()) or {}).get("sweep")
+    except (yaml.YAMLError, AttributeError) as exc:
+        raise ValueError(f"{cfg_file}: unreadable ({exc}); use a new --out") from None
+    if not isinstance(old, dict):
+        raise ValueError(f"{cfg_file}: not a sweep's run folder; use a new --out")
+    new = cfg.model_dump()
+    diff = [k for k in _DEFINITION if canonical_json(old.get(k)) != canonical_json(new.get(k))]
+    if diff:
+        raise ValueError(f"{out} holds another sweep (it differs in {', '.join(diff)}); nothing was written. Use a new "
+                         "--out for a different sweep, or the folder's own config.yaml to continue it")
 
 
 def run_sweep(cfg: SweepConfig, out: str | Path, backend: Literal["local", "ray"] = "local", address: str | None = None,
@@ -868,30 +908,31 @@ def run_sweep(cfg: SweepConfig, out: str | Path, backend: Literal["local", "ray"
     out = Path(out).resolve()
     workers = workers or cfg.execution.workers
     retries = cfg.execution.max_retries if max_retries is None else max_retries
-    with _lock(out):
-        make_run_dir(out, {"sweep": cfg.model_dump()}, argv=argv, seed=cfg.seed)
-        jobs = expand_jobs(cfg, out)
+    with lock_run_dir(out, "sweep", ".sweep.lock"):
+        _check_same_definition(cfg, out)
         table_path = out / "results.csv"
-        done_rows = read_results(table_path)
-        finished = {r["job_id"] for r in done_rows if r["status"] == "ok" or not cfg.execution.retry_errors}
-        todo = [j for j in jobs if j["job_id"] not in finished]
-        skipped = len(jobs) - len(todo)
-        log(f"sweep {cfg.name}: {len(jobs)} jobs, {skipped} already finished, running {len(todo)} on {backend}")
-        table = ResultTable(table_path, table_columns(cfg))
-        counts = {"ok": 0, "error": 0}
-        t0 = time.perf_counter()
-
-        def on_row(row: dict[str, Any]) -> None:
-            row["backend"] = backend
-            table.append(row)
-            counts[row["status"]] += 1
-            n = counts["ok"] + counts["error"]
-            h = row.get("hvu_survival")
-            what = f"HVU survival {h:.3f}" if isinstance(h, float) else f"error: {str(row.get('error'))[:160]}"
-            log(f"  [{n}/{len(todo)}] {row['label']} {_fmt_point({k: row.get(k) for k in cfg.parameter_names()})} "
-                f"rep {row['replicate']}: {what}")
-
+        table = ResultTable(table_path, table_columns(cfg))  # refuses other columns before anything is written
         try:
+            make_run_dir(out, {"sweep": cfg.model_dump()}, argv=argv, seed=cfg.seed)
+            jobs = expand_jobs(cfg, out)
+            done_rows = read_results(table_path)
+            finished = {r["job_id"] for r in done_rows if r["status"] == "ok" or not cfg.execution.retry_errors}
+            todo = [j for j in jobs if j["job_id"] not in finished]
+            skipped = len(jobs) - len(todo)
+            log(f"sweep {cfg.name}: {len(jobs)} jobs, {skipped} already finished, running {len(todo)} on {backend}")
+            counts = {"ok": 0, "error": 0}
+            t0 = time.perf_counter()
+
+            def on_row(row: dict[str, Any]) -> None:
+                row["backend"] = backend
+                table.append(row)
+                counts[row["status"]] += 1
+                n = counts["ok"] + counts["error"]
+                h = row.get("hvu_survival")
+                what = f"HVU survival {h:.3f}" if isinstance(h, float) else f"error: {str(row.get('error'))[:160]}"
+                log(f"  [{n}/{len(todo)}] {row['label']} {_fmt_point({k: row.get(k) for k in cfg.parameter_names()})} "
+                    f"rep {row['replicate']}: {what}")
+
             if todo:
                 if backend == "local":
                     run_local(todo, on_row, workers=workers, max_retries=retries, log=log)

@@ -9,73 +9,174 @@ or TD3 with
 * TensorBoard logs in ``RUN/tb``,
 * a periodic evaluation in P0 (by default) through :func:`train.evaluation.evaluate_controller`,
   the same batched Monte Carlo every other controller is judged by; the best model is kept
-  (``best_model.zip`` + ``best_vecnormalize.pkl``),
+  (``best_policy.pt`` + ``best_vecnormalize.npz``, ``best.json`` says from which timestep),
 * checkpoints every ``checkpoint.freq`` timesteps, written atomically (temporary file +
   ``os.replace``) together with the VecNormalize statistics and a ``checkpoint.json`` naming the
   newest complete one, so a run killed at any instant (``kill -9`` included) resumes from its
   last complete checkpoint with :func:`train` ``(resume=True)``: the timestep count and the
   TensorBoard run continue.
 
-Resuming restores the weights, optimiser state, timestep count and normalisation statistics;
-the environments restart their episodes, so a resumed run is not bit-identical to an
-uninterrupted one (an uninterrupted run with the same seed is).
+Files: everything the project reads back is its own format, which cannot run code when read:
+``policy.pt`` (the policy's tensors and spaces) and ``ckpt_*_state.pt`` (weights, optimiser
+state, timestep count), read with ``torch.load(weights_only=True)``; ``vecnormalize.npz`` (the
+statistics as arrays, read with ``allow_pickle=False``); JSON. ``model.zip`` /
+``best_model.zip`` are written for SB3 users (``PPO.load``, rl-zoo3) and never read back: an
+SB3 zip is a third-party format whose cloudpickle payload runs code when loaded.
+
+A run folder is locked while a training writes to it (a second ``train`` on it fails at once).
+Resuming restores the weights, optimiser state, timestep count and normalisation statistics,
+drops what the killed session did after that checkpoint (later evaluations from
+``eval_history.json``, a best model found there, later checkpoints, TensorBoard steps: the
+event log is purged from the checkpoint's step on) and the temporary files of a write the kill
+interrupted. Resuming a finished run does nothing (or only the final evaluation, when the kill
+came during it). The environments restart their episodes, so a resumed run is not bit-identical
+to an uninterrupted one (an uninterrupted run with the same seed is).
 """
 
 from __future__ import annotations
 
 import io
 import json
-import pickle
+import re
 import shutil
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
 from tqdm.auto import tqdm
 
-from agents.policy import PolicyController
+from agents.policy import NORM_FORMAT, POLICY_FORMAT, PolicyController, load_normalization, sb3_policy_kwargs
 from swarm_env import load_scenario
 from swarm_env.vec_env import make_vec_env
 
 from .config import TrainConfig, algo_class
 from .evaluation import evaluate_controller, summary
-from .runs import atomic_write_bytes, make_run_dir, write_json
+from .runs import atomic_write_bytes, clean_stale_tmp, lock_run_dir, make_run_dir, write_json
 
 __all__ = ["build_model", "latest_checkpoint", "train"]
 
 
-# -- atomic model files -----------------------------------------------------------------------------
-def _atomic_save_model(model, path: Path) -> None:
+# -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
+STATE_FORMAT = "swarm-engage training state v1"
+_CKPT = re.compile(r"ckpt_(\d+)_(state\.pt|vecnormalize\.npz)")
+
+
+def _torch_bytes(obj: Any) -> bytes:
     buf = io.BytesIO()
-    model.save(buf)
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def _algo_name(model) -> str:
+    return type(model).__name__.lower()
+
+
+def _save_policy(model, path: Path) -> None:
+    """The policy's weights and spaces (tensors only: ``agents.policy.load_policy_file`` reads them)."""
+    obs, act = model.observation_space, model.action_space
+    atomic_write_bytes(path, _torch_bytes({
+        "format": POLICY_FORMAT, "algo": _algo_name(model), "state_dict": model.policy.state_dict(),
+        "observation_low": torch.as_tensor(obs.low), "observation_high": torch.as_tensor(obs.high),
+        "action_low": torch.as_tensor(act.low), "action_high": torch.as_tensor(act.high),
+    }))
+
+
+def _save_norm(venv: VecNormalize, path: Path) -> None:
+    """VecNormalize's statistics and settings as plain arrays (``agents.policy.load_normalization``)."""
+    empty = np.zeros(0)
+    obs = venv.obs_rms if venv.norm_obs else None
+    buf = io.BytesIO()
+    np.savez(buf, format=np.array(NORM_FORMAT), obs_mean=obs.mean if obs else empty, obs_var=obs.var if obs else empty,
+             obs_count=np.array(obs.count if obs else 0.0), ret_mean=np.asarray(venv.ret_rms.mean),
+             ret_var=np.asarray(venv.ret_rms.var), ret_count=np.array(venv.ret_rms.count),
+             clip_obs=np.array(venv.clip_obs), clip_reward=np.array(venv.clip_reward), gamma=np.array(venv.gamma),
+             epsilon=np.array(venv.epsilon), norm_obs=np.array(venv.norm_obs), norm_reward=np.array(venv.norm_reward))
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _atomic_save_norm(venv: VecNormalize, path: Path) -> None:
-    # VecNormalize pickles without its venv (what VecNormalize.save writes)
-    atomic_write_bytes(path, pickle.dumps(venv))
-
-
 def _save_pair(model, venv: VecNormalize | None, folder: Path, prefix: str) -> None:
-    _atomic_save_model(model, folder / f"{prefix}model.zip")
+    """``{prefix}policy.pt`` and ``{prefix}vecnormalize.npz`` (ours), and ``{prefix}model.zip`` for SB3 users."""
+    _save_policy(model, folder / f"{prefix}policy.pt")
     if venv is not None:
-        _atomic_save_norm(venv, folder / f"{prefix}vecnormalize.pkl")
+        _save_norm(venv, folder / f"{prefix}vecnormalize.npz")
+    buf = io.BytesIO()
+    model.save(buf)
+    atomic_write_bytes(folder / f"{prefix}model.zip", buf.getvalue())
+
+
+def _save_state(model, path: Path) -> None:
+    """Everything a resumed run needs of the algorithm: state dicts, torch variables, counters."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    _, variables = model._get_torch_save_params()
+    atomic_write_bytes(path, _torch_bytes({
+        "format": STATE_FORMAT, "algo": _algo_name(model), "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(getattr(model, "_n_updates", 0)), "params": model.get_parameters(),
+        "variables": {n: recursive_getattr(model, n).detach().cpu().clone() for n in variables},
+    }))
+
+
+def _load_state(model, path: Path) -> None:
+    """Restore :func:`_save_state`'s file into a freshly built ``model`` (``weights_only``: no code runs)."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, or anything but tensors and plain containers
+        raise ValueError(f"{path}: cannot load the checkpoint ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict) or data.get("format") != STATE_FORMAT:
+        raise ValueError(f"{path}: cannot load the checkpoint (not a training state written by `swarm train`)")
+    if data.get("algo") != _algo_name(model):
+        raise ValueError(f"{path}: cannot load the checkpoint (a {data.get('algo')} state, the config says "
+                         f"{_algo_name(model)})")
+    try:
+        model.set_parameters(data["params"], exact_match=True, device=model.device)
+        with torch.no_grad():
+            for name, value in data["variables"].items():
+                recursive_getattr(model, name).copy_(value)
+        model.num_timesteps = int(data["num_timesteps"])
+        model._n_updates = int(data["n_updates"])
+    except (KeyError, AttributeError, RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot load the checkpoint (it does not match config.yaml: "
+                         f"{str(exc).splitlines()[0]})") from None
+
+
+def _checkpoint_files(folder: Path) -> dict[int, list[Path]]:
+    """The checkpoint files in ``folder`` by timestep (from their names, not their order)."""
+    out: dict[int, list[Path]] = {}
+    for f in folder.glob("ckpt_*"):
+        m = _CKPT.fullmatch(f.name)
+        if m:
+            out.setdefault(int(m.group(1)), []).append(f)
+    return out
 
 
 def latest_checkpoint(run: Path) -> dict[str, Any] | None:
     """The newest complete checkpoint of a run (from ``checkpoint.json``), or None."""
-    meta = run / "checkpoints" / "checkpoint.json"
+    meta = Path(run) / "checkpoints" / "checkpoint.json"
     if not meta.exists():
         return None
+    fix = "; delete checkpoints/ to restart the run from scratch"
     try:
         info = json.loads(meta.read_text())
-    except json.JSONDecodeError as exc:  # cannot happen with atomic writes, but say so clearly
-        raise ValueError(f"{meta}: corrupt checkpoint index ({exc}); delete it to restart from scratch") from exc
-    if not (run / "checkpoints" / info["model"]).exists():
-        raise ValueError(f"{meta} names {info['model']}, which is missing")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:  # cannot happen with atomic writes, but say so clearly
+        raise ValueError(f"{meta}: corrupt checkpoint index ({exc}){fix}") from None
+    if isinstance(info, dict) and "model" in info and "state" not in info:
+        raise ValueError(f"{meta}: a checkpoint of an older swarm-engage (SB3 zip and pickled VecNormalize), which is "
+                         "not loaded because those formats run code when read; start a new run")
+    ok = (isinstance(info, dict) and isinstance(info.get("timesteps"), int) and info["timesteps"] >= 0
+          and all(isinstance(info.get(k), str) and Path(info[k]).name == info[k] and _CKPT.fullmatch(info[k])
+                  for k in ("state",) + (("vecnormalize",) if info.get("vecnormalize") is not None else ())))
+    if not ok:
+        raise ValueError(f"{meta}: corrupt checkpoint index (expected timesteps, state and vecnormalize entries "
+                         f"naming files in checkpoints/){fix}")
+    for k in ("state", "vecnormalize"):
+        if info.get(k) and not (meta.parent / info[k]).exists():
+            raise ValueError(f"{meta} names {info[k]}, which is missing{fix}")
     return info
 
 
@@ -96,27 +197,40 @@ class _Progress(BaseCallback):
 
 
 class _Checkpoint(BaseCallback):
-    def __init__(self, run: Path, freq: int, keep: int, cfg: TrainConfig) -> None:
+    def __init__(self, run: Path, freq: int, keep: int, cfg: TrainConfig, saved_at: int | None = None) -> None:
         super().__init__()
         self.dir = run / "checkpoints"
         self.dir.mkdir(parents=True, exist_ok=True)
         self.freq, self.keep, self.cfg = freq, keep, cfg
+        self.saved_at = saved_at  # timestep of the newest complete checkpoint
         self._next = None
 
     def _on_training_start(self) -> None:
-        self._next = (self.num_timesteps // self.freq + 1) * self.freq if self.freq else None
+        self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
 
     def save(self) -> None:
-        n = self.num_timesteps
+        n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
         venv = self.model.get_vec_normalize_env()
-        _save_pair(self.model, venv, self.dir, f"ckpt_{n:012d}_")
-        write_json(self.dir / "checkpoint.json", {"timesteps": n, "model": f"ckpt_{n:012d}_model.zip",
-                                                  "vecnormalize": f"ckpt_{n:012d}_vecnormalize.pkl" if venv else None,
+        _save_state(self.model, self.dir / f"ckpt_{n:012d}_state.pt")
+        if venv is not None:
+            _save_norm(venv, self.dir / f"ckpt_{n:012d}_vecnormalize.npz")
+        write_json(self.dir / "checkpoint.json", {"timesteps": n, "state": f"ckpt_{n:012d}_state.pt",
+                                                  "vecnormalize": f"ckpt_{n:012d}_vecnormalize.npz" if venv else None,
                                                   "time": time.time()})
-        ckpts = sorted(self.dir.glob("ckpt_*_model.zip"))
-        for old in ckpts[: -self.keep]:
-            old.unlink(missing_ok=True)
-            (self.dir / old.name.replace("_model.zip", "_vecnormalize.pkl")).unlink(missing_ok=True)
+        self.saved_at = n
+        files = _checkpoint_files(self.dir)
+        keep = set(sorted(files)[-self.keep:]) | {n}  # the newest by timestep, and always the one just indexed
+        for step, group in files.items():
+            if step not in keep:
+                for f in group:
+                    f.unlink(missing_ok=True)
+
+    def discard_after(self, n: int) -> None:
+        """Remove checkpoints of a discarded segment (timesteps after ``n``, the one resumed from)."""
+        for step, group in _checkpoint_files(self.dir).items():
+            if step > n:
+                for f in group:
+                    f.unlink(missing_ok=True)
 
     def _on_step(self) -> bool:
         if self._next is not None and self.num_timesteps >= self._next:
@@ -126,9 +240,13 @@ class _Checkpoint(BaseCallback):
 
 
 class _Evaluate(BaseCallback):
-    """Evaluates the current policy with the project's batched Monte Carlo; keeps the best."""
+    """Evaluates the current policy with the project's batched Monte Carlo; keeps the best.
 
-    def __init__(self, run: Path, cfg: TrainConfig) -> None:
+    ``resumed_at``: the timestep a resumed run continues from; evaluations after it (and a best
+    model found after it) belong to the discarded segment of the killed session and are dropped.
+    """
+
+    def __init__(self, run: Path, cfg: TrainConfig, resumed_at: int | None = None) -> None:
         super().__init__()
         self.run, self.cfg = run, cfg
         self.scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
@@ -136,15 +254,30 @@ class _Evaluate(BaseCallback):
         self._next = None
         self.history: list[dict[str, Any]] = []
         self.best = -1.0
-        hist_file = run / "eval_history.json"
+        hist_file, best_file = run / "eval_history.json", run / "best.json"
         if hist_file.exists():
-            self.history = json.loads(hist_file.read_text())
+            self.history = _read_json_list(hist_file)
+        best = _read_json_dict(best_file)
+        if resumed_at is not None:
+            kept = [h for h in self.history if h["timesteps"] <= resumed_at]
+            if len(kept) != len(self.history):
+                self.history = kept
+                write_json(hist_file, self.history)
+            if best is not None and best.get("timesteps", 0) > resumed_at:  # found in the discarded segment
+                for f in ("best_policy.pt", "best_vecnormalize.npz", "best_model.zip", "best.json"):
+                    (run / f).unlink(missing_ok=True)
+                best = None
+                self.best = -1.0
+                return
+        if best is not None:
+            self.best = float(best.get("hvu_survival", -1.0))
+        else:
             self.best = max((h["hvu_survival"]["mean"] for h in self.history), default=-1.0)
 
     def _on_training_start(self) -> None:
-        self._next = (self.num_timesteps // self.freq + 1) * self.freq if self.freq else None
+        self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
 
-    def evaluate(self) -> dict[str, Any]:
+    def evaluate(self, final: bool = False) -> dict[str, Any]:
         venv = self.model.get_vec_normalize_env()
         ctrl = PolicyController(self.model, layout=self.cfg.layout, k_attackers=self.cfg.env.k_attackers,
                                 k_defenders=self.cfg.env.k_defenders, obs_clip=self.cfg.env.obs_clip,
@@ -154,7 +287,10 @@ class _Evaluate(BaseCallback):
         e = self.cfg.eval
         res = evaluate_controller(ctrl, self.scenario, mode=e.mode, runs=e.episodes, seed=e.seed, layout_seed=e.layout_seed)
         out = summary(res, curves=False)
-        out["timesteps"] = int(self.num_timesteps)
+        n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
+        out["timesteps"] = n
+        if final:
+            out["final"] = True
         self.history.append(out)
         write_json(self.run / "eval_history.json", self.history)
         hvu = out["hvu_survival"]["mean"]
@@ -164,13 +300,41 @@ class _Evaluate(BaseCallback):
         if hvu > self.best:
             self.best = hvu
             _save_pair(self.model, venv, self.run, "best_")
+            write_json(self.run / "best.json", {"timesteps": n, "hvu_survival": hvu})
         return out
+
+    def final(self) -> dict[str, Any]:
+        """The final evaluation; one already recorded at this timestep (a kill came after it) is reused."""
+        last = self.history[-1] if self.history else None
+        if last is not None and last.get("final") and last["timesteps"] == int(self.model.num_timesteps):
+            return last
+        return self.evaluate(final=True)
 
     def _on_step(self) -> bool:
         if self._next is not None and self.num_timesteps >= self._next:
             self.evaluate()
             self._next += self.freq
         return True
+
+
+def _read_json_list(path: Path) -> list[dict[str, Any]]:
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: corrupt ({exc}); delete it to start the evaluation history afresh") from None
+    if not isinstance(data, list) or not all(isinstance(h, dict) and isinstance(h.get("timesteps"), int)
+                                             and isinstance(h.get("hvu_survival"), dict) for h in data):
+        raise ValueError(f"{path}: not an evaluation history (a list of evaluations); delete it to start afresh")
+    return data
+
+
+def _read_json_dict(path: Path) -> dict[str, Any] | None:
+    """A small JSON record of ours, or None when it is missing or unreadable (then it is rebuilt)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return data if isinstance(data, dict) else None
 
 
 # -- residual actions -------------------------------------------------------------------------------
@@ -222,13 +386,15 @@ def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
     venv = VecMonitor(venv)
     gamma = cfg.algo_kwargs.get("gamma", 0.99)
     if norm_from is not None:
-        with open(norm_from, "rb") as fh:
-            try:
-                norm = pickle.load(fh)
-            except Exception as exc:
-                raise ValueError(f"{norm_from}: corrupt VecNormalize statistics ({exc})") from exc
-        norm.set_venv(venv)
-        norm.training = True
+        st = load_normalization(norm_from)
+        norm = VecNormalize(venv, norm_obs=st["norm_obs"], norm_reward=st["norm_reward"], clip_obs=st["clip_obs"],
+                            clip_reward=st["clip_reward"], gamma=st["gamma"], epsilon=st["epsilon"])
+        if st["norm_obs"]:
+            if st["obs_mean"].shape != norm.obs_rms.mean.shape:
+                raise ValueError(f"{norm_from}: statistics of observations of shape {st['obs_mean'].shape}, the "
+                                 f"environment gives {norm.obs_rms.mean.shape}")
+            norm.obs_rms.mean, norm.obs_rms.var, norm.obs_rms.count = st["obs_mean"], st["obs_var"], st["obs_count"]
+        norm.ret_rms.mean, norm.ret_rms.var, norm.ret_rms.count = st["ret_mean"], st["ret_var"], st["ret_count"]
         return norm
     if cfg.normalize.obs or cfg.normalize.reward:
         return VecNormalize(venv, norm_obs=cfg.normalize.obs, norm_reward=cfg.normalize.reward,
@@ -238,12 +404,8 @@ def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
 
 def build_model(cfg: TrainConfig, venv, tensorboard_log: str | None):
     cls = algo_class(cfg.algo)
-    act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[cfg.policy.activation]
-    pk: dict[str, Any] = {"net_arch": list(cfg.policy.net_arch), "activation_fn": act}
-    if cfg.policy.log_std_init is not None and cfg.algo == "ppo":
-        pk["log_std_init"] = cfg.policy.log_std_init
-    return cls("MlpPolicy", venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log, policy_kwargs=pk,
-               device=cfg.device, **cfg.algo_kwargs)
+    return cls("MlpPolicy", venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
+               policy_kwargs=sb3_policy_kwargs(cfg), device=cfg.device, **cfg.algo_kwargs)
 
 
 def _actor_actions(model, obs: torch.Tensor) -> torch.Tensor:
@@ -324,64 +486,106 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list
           progress: bool = True) -> dict[str, Any]:
     """Train per ``cfg`` into the run folder ``out`` (or continue it with ``resume=True``).
 
-    Returns the run summary (also written to ``RUN/results.json``).
+    The folder is locked for the whole call: a second training on it fails at once (ValueError).
+    Returns the run summary (also written to ``RUN/results.json``); resuming a finished run returns
+    its summary and changes nothing.
     """
     run = Path(out)
+    if resume and not (run / "config.yaml").exists():
+        raise FileNotFoundError(f"--resume {run}: not a training run folder (no config.yaml)")
+    with lock_run_dir(run, "training run", ".train.lock"):
+        return _train(cfg, run, resume, argv, progress)
+
+
+def _purge_tensorboard(tb: Path, step: int) -> None:
+    """Mark the TensorBoard run that a resumed session continues as restarting at ``step``:
+    TensorBoard drops the discarded segment's events from that step on (a SessionLog START,
+    ``SummaryWriter(purge_step=...)``)."""
+    from stable_baselines3.common.utils import get_latest_run_id
+    from torch.utils.tensorboard import SummaryWriter
+
+    latest = get_latest_run_id(str(tb), "run")
+    if latest:
+        SummaryWriter(log_dir=str(tb / f"run_{latest}"), purge_step=step).close()
+
+
+def _train(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     ckpt = latest_checkpoint(run) if resume else None
-    if resume and not (run / "config.yaml").exists():
-        raise FileNotFoundError(f"--resume {run}: not a training run folder (no config.yaml)")
     if not resume:
         if (run / "checkpoints").exists():
             raise FileExistsError(f"{run} already holds a training run; use --resume {run} or a new --out")
         make_run_dir(run, {"train": cfg.to_dict()}, argv=argv, seed=cfg.seed)
-    cls = algo_class(cfg.algo)
-    tb = str(run / "tb")
-    if ckpt is not None:
-        cdir = run / "checkpoints"
-        venv = _make_env(cfg, cdir / ckpt["vecnormalize"] if ckpt.get("vecnormalize") else None)
-        try:
-            model = cls.load(str(cdir / ckpt["model"]), env=venv, device=cfg.device, tensorboard_log=tb)
-        except Exception as exc:
-            raise ValueError(f"{cdir / ckpt['model']}: cannot load the checkpoint ({exc})") from exc
-        start = int(model.num_timesteps)
-        print(f"resuming {run} from {ckpt['model']} at {start} timesteps")
     else:
-        venv = _make_env(cfg)
-        model = build_model(cfg, venv, tb)
-        start = 0
-        if cfg.pretrain is not None:
-            info = pretrain(model, venv, cfg)
-            write_json(run / "pretrain.json", info)
-            print(f"behaviour cloning from {cfg.pretrain.controller!r}: {info['samples']} samples, "
-                  f"action MSE {info['initial_mse']:.4f} -> {info['final_mse']:.4f}")
-    remaining = cfg.total_timesteps - start
-    evaluator = _Evaluate(run, cfg)
-    checkpointer = _Checkpoint(run, cfg.checkpoint.freq, cfg.checkpoint.keep, cfg)
-    callbacks = [evaluator, checkpointer]
-    if progress:
-        callbacks.insert(0, _Progress(cfg.total_timesteps, start))
-    t0 = time.perf_counter()
-    if remaining > 0:
-        model.learn(total_timesteps=remaining, callback=CallbackList(callbacks), reset_num_timesteps=ckpt is None,
-                    tb_log_name="run")
-    wall = time.perf_counter() - t0
-    checkpointer.init_callback(model)
-    checkpointer.save()
-    norm = model.get_vec_normalize_env()
-    _save_pair(model, norm, run, "")
-    evaluator.init_callback(model)
-    final = evaluator.evaluate()
-    model.logger.dump(model.num_timesteps)
-    if not (run / "best_model.zip").exists():
-        shutil.copy(run / "model.zip", run / "best_model.zip")
-    result = {
-        "name": cfg.name, "algo": cfg.algo, "layout": cfg.layout, "scenario": cfg.scenario,
-        "timesteps": int(model.num_timesteps), "wall_s_this_session": wall,
-        "final_eval": final, "best_eval_hvu_survival": evaluator.best,
-        "resumed_from": ckpt["timesteps"] if ckpt else None,
-    }
-    write_json(run / "results.json", result)
-    venv.close()
+        stale = clean_stale_tmp(run)
+        if stale:
+            print(f"removed {len(stale)} temporary file(s) of a write the last session did not finish")
+    if ckpt is not None and ckpt["timesteps"] >= cfg.total_timesteps:
+        done = _read_json_dict(run / "results.json")
+        if done is not None and done.get("timesteps") == ckpt["timesteps"]:
+            print(f"{run} is finished ({ckpt['timesteps']} of {cfg.total_timesteps} timesteps): nothing to do "
+                  f"(to train on: --resume {run} --set total_timesteps=N)")
+            return done
+    resumed_at = (ckpt["timesteps"] if ckpt else 0) if resume else None
+    tb = str(run / "tb")
+    venv = None
+    try:
+        if ckpt is not None:
+            cdir = run / "checkpoints"
+            venv = _make_env(cfg, cdir / ckpt["vecnormalize"] if ckpt.get("vecnormalize") else None)
+            model = build_model(cfg, venv, tb)
+            _load_state(model, cdir / ckpt["state"])
+            start = int(model.num_timesteps)
+            print(f"resuming {run} from {ckpt['state']} at {start} timesteps")
+        else:
+            venv = _make_env(cfg)
+            model = build_model(cfg, venv, tb)
+            start = 0
+            if cfg.pretrain is not None:
+                info = pretrain(model, venv, cfg)
+                write_json(run / "pretrain.json", info)
+                print(f"behaviour cloning from {cfg.pretrain.controller!r}: {info['samples']} samples, "
+                      f"action MSE {info['initial_mse']:.4f} -> {info['final_mse']:.4f}")
+        remaining = cfg.total_timesteps - start
+        evaluator = _Evaluate(run, cfg, resumed_at)
+        checkpointer = _Checkpoint(run, cfg.checkpoint.freq, cfg.checkpoint.keep, cfg,
+                                   saved_at=ckpt["timesteps"] if ckpt else None)
+        if resume:
+            checkpointer.discard_after(start)
+            _purge_tensorboard(run / "tb", start + 1)  # what was logged at the checkpoint's step stays
+        callbacks = [evaluator, checkpointer]
+        if progress:
+            callbacks.insert(0, _Progress(cfg.total_timesteps, start))
+        t0 = time.perf_counter()
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=CallbackList(callbacks), reset_num_timesteps=ckpt is None,
+                        tb_log_name="run")
+        else:  # only the final evaluation is missing (the last session was killed during it)
+            from stable_baselines3.common.utils import configure_logger
+
+            model.set_logger(configure_logger(0, tb, "run", reset_num_timesteps=False))
+        wall = time.perf_counter() - t0
+        checkpointer.init_callback(model)
+        if checkpointer.saved_at != model.num_timesteps:
+            checkpointer.save()
+        norm = model.get_vec_normalize_env()
+        _save_pair(model, norm, run, "")
+        evaluator.init_callback(model)
+        final = evaluator.final()
+        model.logger.dump(model.num_timesteps)
+        if not (run / "best_policy.pt").exists():
+            for name in ("policy.pt", "vecnormalize.npz", "model.zip"):
+                if (run / name).exists():
+                    shutil.copy(run / name, run / f"best_{name}")
+        result = {
+            "name": cfg.name, "algo": cfg.algo, "layout": cfg.layout, "scenario": cfg.scenario,
+            "timesteps": int(model.num_timesteps), "wall_s_this_session": wall,
+            "final_eval": final, "best_eval_hvu_survival": evaluator.best,
+            "resumed_from": ckpt["timesteps"] if ckpt else None,
+        }
+        write_json(run / "results.json", result)
+    finally:
+        if venv is not None:
+            venv.close()
     return result

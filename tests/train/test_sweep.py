@@ -144,7 +144,7 @@ def test_a_job_that_raises_is_recorded_and_the_rest_finish(local_sweep):
     assert len(rows) == 10 and len({r["job_id"] for r in rows}) == 10
     (bad,) = [r for r in rows if r["status"] == "error"]
     assert bad["label"] == "optimised" and bad["optimize.order"] == 1
-    assert "ValueError" in bad["error"] and "order must be >= 2" in bad["error"]
+    assert "ValueError" in bad["error"] and "order must be >=" in bad["error"]
     for r in rows:
         if r["status"] == "ok":
             assert 0 <= r["hvu_lo"] <= r["hvu_survival"] <= r["hvu_hi"] <= 1 and r["runs"] == 8

@@ -36,7 +36,8 @@ def test_train_cli_produces_a_loadable_model_and_run_folder(tmp_path, capsys):
     cfg.write_text(yaml.safe_dump(TINY))
     out = tmp_path / "run"
     assert main(["train", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
-    for f in ("config.yaml", "command.txt", "versions.json", "model.zip", "vecnormalize.pkl", "best_model.zip",
+    for f in ("config.yaml", "command.txt", "versions.json", "model.zip", "policy.pt", "vecnormalize.npz",
+              "best_model.zip", "best_policy.pt", "best_vecnormalize.npz",
               "results.json", "eval_history.json", "checkpoints/checkpoint.json"):
         assert (out / f).exists(), f
     assert list((out / "tb").rglob("events.out.tfevents.*"))
@@ -66,11 +67,11 @@ def test_corrupt_checkpoint_gives_a_clear_error(tmp_path):
     out = tmp_path / "run"
     train(load_train_config(TINY), out, progress=False)
     meta = json.loads((out / "checkpoints" / "checkpoint.json").read_text())
-    (out / "checkpoints" / meta["model"]).write_bytes(b"not a zip")
+    (out / "checkpoints" / meta["state"]).write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot load the checkpoint"):
-        train(load_train_config(TINY), out, resume=True, progress=False)
-    (out / "model.zip").write_bytes(b"garbage")
-    with pytest.raises(ValueError, match="cannot load"):
+        train(load_train_config({**TINY, "total_timesteps": 800}), out, resume=True, progress=False)
+    (out / "policy.pt").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="not a policy file"):
         PolicyController.load(out / "model.zip")
 
 

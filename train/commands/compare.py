@@ -10,12 +10,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from agents.policy import SB3_ZIP_NOTE
+
 NAME = "compare"
 HELP = "Compare heuristics, Bernstein optimisations and learned policies under the same P0 Monte Carlo."
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", required=True, help="comparison config: a name in configs/experiments/ or a YAML path")
+    p.add_argument("--config", required=True, help="comparison config: a name in configs/experiments/ or a YAML path "
+                   f"(learned policies: {SB3_ZIP_NOTE})")
     p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="override a config key")
     p.add_argument("--out", help="output folder (default runs/compare/NAME); reused artefacts are kept")
     p.add_argument("--threads", type=int, default=1,

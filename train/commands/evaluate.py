@@ -13,8 +13,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from agents.policy import SB3_ZIP_NOTE
 from swarm_env import load_scenario
 
+from ._args import positive_int
 from .optimize import parse_overrides
 
 NAME = "evaluate"
@@ -22,16 +24,17 @@ HELP = "evaluate a controller (stationary, trajectory file, ...) by P0 Monte Car
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--controller", required=True, help="'stationary' or a trajectory file / optimize run folder")
+    p.add_argument("--controller", required=True,
+                   help=f"'stationary', a heuristic, a trajectory file / optimize run folder or a train run folder ({SB3_ZIP_NOTE})")
     p.add_argument("--scenario", default=None, help="scenario name or YAML path (default: the trajectory's)")
     p.add_argument("--mode", default="P0", choices=["P0", "P1", "P2", "P3"])
-    p.add_argument("--runs", type=int, default=200, help="realisations (one batch)")
+    p.add_argument("--runs", type=positive_int, default=200, help="realisations (one batch)")
     p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
     p.add_argument("--layout-seed", type=int, default=None,
                    help="shared initial layout (default: the trajectory's, else 0); -1: one layout per run")
     p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="scenario override (repeatable)")
     p.add_argument("--out", default=None, help="folder for evaluation.json and figures (default: print only)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
 
 
 def run(args: argparse.Namespace) -> int:

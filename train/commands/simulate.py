@@ -20,11 +20,13 @@ import torch
 from tqdm.auto import tqdm
 
 from agents import resolve_controller
+from agents.policy import SB3_ZIP_NOTE
 from swarm_env import MODES, Simulator, initial_layout, load_scenario
 from swarm_env.plots import plot_survival
 from swarm_env.stats import mean_interval, survival_curves, wilson_interval
 
 from ..runs import make_run_dir, write_json
+from ._args import positive_int
 
 NAME = "simulate"
 HELP = "Simulate engagements (stationary defenders by default) and report survival at t_f."
@@ -46,14 +48,15 @@ def parse_overrides(items: list[str] | None) -> dict[str, Any]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="small_20v5", help="scenario name or YAML path (default small_20v5)")
     p.add_argument("--mode", default="P0", choices=[*MODES, "all"], help="model mode, or 'all' for P0-P3")
-    p.add_argument("--runs", type=int, default=200, help="P0 realisations (deterministic modes run once)")
-    p.add_argument("--controller", default="stationary", help="controller (name or file; default stationary)")
+    p.add_argument("--runs", type=positive_int, default=200, help="P0 realisations (deterministic modes run once)")
+    p.add_argument("--controller", default="stationary",
+                   help=f"controller (name, trajectory file or run folder; default stationary; {SB3_ZIP_NOTE})")
     p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
     p.add_argument("--layout-seed", type=int, default=0, help="seed of the initial layout shared by all runs")
     p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="scenario field override")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     p.add_argument("--out", default="runs/simulate", help="output folder")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=positive_int, default=1,
                    help="torch threads (default 1: on a busy 2-core machine more threads stall)")
 
 
