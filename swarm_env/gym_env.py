@@ -30,6 +30,7 @@ from gymnasium import spaces
 from .episode import DECISION_SECONDS, summary_dict, survivors
 from .observations import global_state
 from .render import EnvRendering
+from .validation import as_real_array, check_options, check_seed
 
 __all__ = ["HVUDefenseGymEnv"]
 
@@ -52,8 +53,8 @@ class HVUDefenseGymEnv(EnvRendering, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         """``seed`` reseeds the engagement (layout, P0 draws); ``options`` is not used."""
+        seed, _ = check_seed(seed), check_options(options)
         super().reset(seed=seed)
-        del options
         self._core.reset(None if seed is None else [int(seed)])
         self._over = False
         if self.render_mode == "human":
@@ -66,10 +67,7 @@ class HVUDefenseGymEnv(EnvRendering, gym.Env):
         if self._over:
             raise RuntimeError("step() after the episode ended: call reset() to start a new one")
         m = self.scenario.n_defenders
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"action is not numeric: {action!r}") from exc
+        a = as_real_array(action, "action")
         if a.shape != (m * 3,):
             raise ValueError(f"action: expected shape ({m * 3},) (M * 3), got {a.shape}")
         bad = ~np.isfinite(a)

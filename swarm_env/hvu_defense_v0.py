@@ -137,16 +137,14 @@ from pettingzoo.utils import BaseWrapper, parallel_to_aec, wrappers
 from .episode import DECISION_SECONDS, summary, summary_dict
 from .observations import defender_observations, global_state
 from .render import EnvRendering
+from .validation import as_real_array, check_options, check_seed, is_real_array
 
 __all__ = ["CheckActionWrapper", "check_agent_action", "env", "parallel_env", "raw_env"]
 
 
 def check_agent_action(agent: str, action: Any) -> np.ndarray:
     """One agent's action as a float64 (3,) array; ValueError naming the agent if unusable."""
-    try:
-        a = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"action of {agent!r} is not numeric: {action!r}") from exc
+    a = as_real_array(action, f"action of {agent!r}")
     if a.shape != (3,):
         raise ValueError(f"action of {agent!r}: expected shape (3,), got {a.shape}")
     if not np.isfinite(a).all():
@@ -203,8 +201,10 @@ class raw_env(EnvRendering, ParallelEnv):
         """The (1, M, 3) float64 action tensor of the active agents; ValueError naming any bad one."""
         u = np.zeros((1, len(self.possible_agents), 3), dtype=np.float64)
         index = self._index
-        try:  # fast path: every action a numeric length-3 sequence
+        try:  # fast path: every action a real numeric length-3 sequence (no cast from complex, str, bool)
             for a in self.agents:
+                if not is_real_array(actions[a]):
+                    raise TypeError
                 u[0, index[a]] = actions[a]
             ok = bool(np.isfinite(u).all())
         except (TypeError, ValueError):
@@ -220,9 +220,7 @@ class raw_env(EnvRendering, ParallelEnv):
 
         ``options`` is accepted for API compatibility and not used.
         """
-        del options
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
-            raise TypeError(f"seed must be an int or None, got {seed!r}")
+        seed, _ = check_seed(seed), check_options(options)
         self._core.reset(None if seed is None else [int(seed)])
         self.agents = self.possible_agents[:]
         self._episode_over = False

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 __all__ = [
     "MODES",
@@ -77,12 +77,37 @@ def _vector3(value: Any) -> Any:
     out = tuple(float(_number(v)) for v in items)
     if not all(math.isfinite(v) for v in out):
         raise ValueError("all 3 numbers must be finite")
+    if max(abs(v) for v in out) > _LIMIT:
+        raise ValueError(f"each of the 3 numbers must be between {-_LIMIT:g} and {_LIMIT:g}")
     return out
 
 
-Float = Annotated[float, BeforeValidator(_number), Field(allow_inf_nan=False)]
-NonNeg = Annotated[float, BeforeValidator(_number), Field(ge=0, allow_inf_nan=False)]
-Pos = Annotated[float, BeforeValidator(_number), Field(gt=0, allow_inf_nan=False)]
+def _bounded(lo: float, hi: float, what: str) -> Any:
+    """A finite float in [lo, hi]; outside, the error names the range and what the field is.
+
+    The bounds are physical sanity, not modelling choices: beyond them the float arithmetic of the
+    simulator overflows or divides by zero (gains, rates, lengths and speeds above 1e6 in model
+    units; length scales below 1e-6), long before any meaningful engagement.
+    """
+
+    def check(v: float) -> float:
+        if not lo <= v <= hi:
+            raise ValueError(f"must be between {lo:g} and {hi:g} ({what})")
+        return v
+
+    return Annotated[float, BeforeValidator(_number), Field(allow_inf_nan=False), AfterValidator(check)]
+
+
+_LIMIT = 1e6  # largest gain, rate, length, speed or acceleration (model units)
+_SMALLEST = 1e-6  # smallest length scale, acceleration or time step
+_MAX_T_FINAL = 1e5
+_MAX_STEPS = 10_000_000
+Gain = _bounded(0.0, _LIMIT, "a gain or rate >= 0")
+Length = _bounded(_SMALLEST, _LIMIT, "a length scale > 0")
+Extent = _bounded(0.0, _LIMIT, "a distance >= 0")
+Accel = _bounded(_SMALLEST, _LIMIT, "an acceleration or speed > 0")
+Duration = _bounded(_SMALLEST, _MAX_T_FINAL, "seconds > 0")
+TimeStep = _bounded(_SMALLEST, 100.0, "seconds > 0")
 Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_vector3)]
 
 
@@ -100,34 +125,34 @@ class Scenario(BaseModel):
     n_attackers: Annotated[int, BeforeValidator(_integer), Field(ge=1, le=_MAX_AGENTS)] = 20
     n_defenders: Annotated[int, BeforeValidator(_integer), Field(ge=0, le=_MAX_AGENTS)] = 5
     # attacker swarm (Leonard-Fiorelli)
-    alpha_cohesion: NonNeg = 0.5
-    d0: Pos = 1.0
-    d1: Pos = 6.0
-    alpha_repulsion: NonNeg = 6.0
-    s0: Pos = 3.0
-    k_leader: NonNeg = 5.0
-    damping: NonNeg = 5.0
-    attacker_max_accel: Pos = 10.0
-    r_min: Pos = 0.05
+    alpha_cohesion: Gain = 0.5
+    d0: Length = 1.0
+    d1: Length = 6.0
+    alpha_repulsion: Gain = 6.0
+    s0: Length = 3.0
+    k_leader: Gain = 5.0
+    damping: Gain = 5.0
+    attacker_max_accel: Accel = 10.0
+    r_min: Length = 0.05
     # weapons
-    lambda_a: NonNeg = 0.05
-    sigma_a: Pos = 2.0
-    lambda_d: NonNeg = 0.1
-    sigma_d: Pos = 3.0
+    lambda_a: Gain = 0.05
+    sigma_a: Length = 2.0
+    lambda_d: Gain = 0.1
+    sigma_d: Length = 3.0
     # defenders
-    defender_max_accel: Pos = 1.0
-    defender_max_speed: Pos | None = None
+    defender_max_accel: Accel = 1.0
+    defender_max_speed: Accel | None = None
     # time
-    t_final: Pos = 60.0
-    dt: Pos = 0.05
+    t_final: Duration = 60.0
+    dt: TimeStep = 0.05
     # P3 threshold
     survival_threshold: Annotated[float, BeforeValidator(_number), Field(gt=0, lt=1)] = 0.5
     # HVU and initial layout
     hvu_pos: Vec3 = (0.0, 0.0, 0.0)
-    attacker_distance: NonNeg = 40.0
-    attacker_spread: NonNeg = 10.0
+    attacker_distance: Extent = 40.0
+    attacker_spread: Extent = 10.0
     attacker_direction: Vec3 = (1.0, 0.0, 0.0)
-    defender_radius: NonNeg = 8.0
+    defender_radius: Extent = 8.0
     defender_cap_angle: Annotated[float, BeforeValidator(_number), Field(gt=0, le=180)] = 60.0
     # numerics of the pairwise evaluation (how, not what: swarm_env.physics.evaluate)
     interaction: Literal["auto", "all_pairs", "neighbor"] = "auto"
@@ -137,7 +162,7 @@ class Scenario(BaseModel):
     kernel_tolerance: Annotated[float, BeforeValidator(_number), Field(gt=0, le=1e-2)] = 1e-6
     """Neighbour path: pairs whose damage kernel Phi is below this are neglected (a rate error of
     at most lambda * kernel_tolerance per neglected pair; bound in swarm_env.neighbors)."""
-    neighbor_skin: NonNeg = 1.0
+    neighbor_skin: Extent = 1.0
     """Neighbour path: Verlet skin (length); pair lists are reused until an agent moves skin / 2."""
     compile_kernel: bool = False
     """All-pairs path: run the pairwise kernel through torch.compile (eager fallback with a warning)."""
@@ -156,6 +181,11 @@ class Scenario(BaseModel):
             raise ValueError(
                 f"t_final / dt = {self.t_final} / {self.dt} = {steps:g} is not a positive whole "
                 "number of steps; choose t_final as a multiple of dt"
+            )
+        if steps > _MAX_STEPS:
+            raise ValueError(
+                f"t_final / dt = {self.t_final} / {self.dt} = {steps:g} physics steps, more than {_MAX_STEPS:,}; "
+                "raise dt or lower t_final"
             )
         if sum(v * v for v in self.attacker_direction) < 1e-12:
             raise ValueError("attacker_direction = (0, 0, 0) has no direction; give a non-zero vector")

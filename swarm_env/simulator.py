@@ -521,7 +521,9 @@ class Simulator:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive int (physics steps), got {n!r}")
         st = self.state
-        if int(st.step.max()) > self.n_steps - n:  # one check (a device sync) on the fast path
+        # one check (a device sync) on the fast path: steps left, and a finite state (else "over")
+        if int(torch.where(_finite(st), st.step.max(), _NOT_FINITE)) > self.n_steps - n:
+            _check_finite(self, st)
             if bool((st.step >= self.n_steps).any()):
                 done = (st.step >= self.n_steps).nonzero().flatten().tolist()
                 raise RuntimeError(
@@ -639,6 +641,7 @@ class Simulator:
                 pos_a.append(st.attacker_pos)
                 pos_d.append(st.defender_pos)
         self._state, self._eval = st, ev
+        _check_finite(self, st)  # once per rollout, not per step
         t = t0 + self.dt * torch.arange(n_steps + 1, dtype=self.dtype, device=self.device)
         log_h0 = log_ha = None
         if log_hazard:  # the accumulated hazards of this rollout (from its start), in log space
@@ -658,6 +661,38 @@ class Simulator:
             hvu_log_hazard=log_h0,
             attacker_log_hazard=log_ha,
         )
+
+
+class NonFiniteStateError(ValueError):
+    """The simulated state became NaN or infinite (the scenario's values overflow the arithmetic)."""
+
+
+_NOT_FINITE = 2**62  # stands in for the step count of a non-finite state in the fused check
+
+
+def _finite(st: SimState) -> torch.Tensor:
+    """A 0-d bool tensor: are the positions, velocities and attacker Q of ``st`` all finite?
+    (A sum is NaN or infinite when any term is; no host sync.)"""
+    total = st.attacker_pos.sum() + st.attacker_vel.sum() + st.defender_pos.sum() + st.defender_vel.sum()
+    return torch.isfinite(total + st.attacker_q.sum())
+
+
+def _check_finite(sim: Simulator, st: SimState) -> None:
+    """Raise :class:`NonFiniteStateError` naming the engagements and the time if ``st`` is not finite."""
+    if bool(_finite(st)):
+        return
+    parts = (st.attacker_pos, st.attacker_vel, st.defender_pos, st.defender_vel)
+    bad = torch.zeros(st.t.shape, dtype=torch.bool, device=st.t.device)
+    for x in parts:
+        bad |= ~torch.isfinite(x).flatten(1).all(1)
+    bad |= ~torch.isfinite(st.attacker_q).all(1)
+    ids = bad.nonzero().flatten().tolist()
+    t = float(st.t[ids[0]]) if ids else float("nan")
+    raise NonFiniteStateError(
+        f"the state of engagement(s) {ids[:10]} became NaN or infinite by t = {t:g} (scenario {sim.scenario.name!r}, "
+        f"dt = {sim.dt:g}, {str(sim.dtype).removeprefix('torch.')}): its values are beyond what the integration "
+        "resolves; lower dt or the gains / accelerations, or use float64. Reset before stepping again"
+    )
 
 
 def initial_layout(

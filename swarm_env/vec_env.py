@@ -41,6 +41,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 from . import rng
 from .episode import EngagementCore, make_config, summary_dict
 from .observations import defender_observations, global_state
+from .validation import as_real_array, check_seed
 
 __all__ = ["HVUDefenseVecEnv", "make_vec_env"]
 
@@ -100,6 +101,7 @@ class HVUDefenseVecEnv(VecEnv):
 
         ``seed=None`` draws a base seed from the OS (never from the global numpy RNG).
         """
+        seed = check_seed(seed)
         if seed is None:
             seed = rng.fresh_seed()
         self._engagement_seeds = [int(seed) + b for b in range(self.n_engagements)]
@@ -136,14 +138,13 @@ class HVUDefenseVecEnv(VecEnv):
         return self._obs()
 
     def step_async(self, actions: np.ndarray) -> None:
+        if actions is None:
+            raise ValueError(f"actions is None: give an array of shape {(self.num_envs, *self.action_space.shape)}")
         self._actions = actions
 
     def _check_actions(self, actions: Any) -> torch.Tensor:
         b, m = self.n_engagements, self.n_defenders
-        try:
-            a = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"actions are not numeric: {type(actions).__name__}") from exc
+        a = as_real_array(actions, "actions")
         want = (self.num_envs, *self.action_space.shape)
         if a.shape != want:
             raise ValueError(f"actions: expected shape {want}, got {a.shape}")

@@ -65,7 +65,7 @@ def test_negative_rate_or_range_names_field_and_value(field, value):
     with pytest.raises(ScenarioError) as err:
         load_scenario("small_20v5", **{field: value})
     msg = str(err.value)
-    assert repr(field) in msg and "greater than" in msg
+    assert repr(field) in msg and "must be between" in msg and str(value) in msg
 
 
 @settings(max_examples=30)
@@ -110,3 +110,76 @@ def test_other_consistency_errors():
 def test_round_trip_through_dict():
     sc = load_scenario("paper_50v50", mode="P3")
     assert load_scenario(sc.to_dict()) == sc
+
+
+# -- physical bounds (issue 14): no accepted value makes NaN, an overflow or a division by zero ------
+BOUNDS = {  # field: (lowest, highest) accepted
+    **{f: (0.0, 1e6) for f in RATES},
+    **{f: (1e-6, 1e6) for f in ("d0", "d1", "s0", "r_min", "sigma_a", "sigma_d", "attacker_max_accel",
+                                "defender_max_accel", "defender_max_speed")},
+    **{f: (0.0, 1e6) for f in ("attacker_distance", "attacker_spread", "defender_radius", "neighbor_skin")},
+    "t_final": (1e-6, 1e5), "dt": (1e-6, 100.0),
+}
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("damping", 1e100), ("alpha_cohesion", 1e100), ("d0", 1e100), ("attacker_distance", 1e100),
+    ("d1", 1e-300), ("s0", 1e-300), ("r_min", 1e30), ("attacker_max_accel", 1e30), ("defender_max_speed", 1e30),
+    ("t_final", 1e30), ("dt", 1e-300), ("hvu_pos", [1e30, 0, 0]), ("attacker_direction", [0, 1e300, 0]),
+])
+def test_values_that_used_to_make_nan_or_crash_are_rejected_with_their_range(field, value):
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("small_20v5", **{field: value})
+    msg = str(err.value)
+    assert repr(field) in msg and "between" in msg
+
+
+def test_too_many_physics_steps_are_rejected():
+    with pytest.raises(ScenarioError, match="physics steps"):
+        load_scenario("small_20v5", t_final=1e5, dt=1e-4)
+
+
+def test_bounds_are_inclusive_and_the_shipped_scenarios_valid():
+    for name in available_scenarios():
+        load_scenario(name)
+    for field, (lo, hi) in BOUNDS.items():
+        for v in (lo, hi):
+            if field in ("t_final", "dt"):
+                continue  # bound together by whole steps, checked above
+            fast = field in RATES[:2] and v == hi  # lambda = 1e6 needs dt <= 1e-6
+            load_scenario("small_20v5", **{field: v}, dt=1e-6 if fast else 0.05, t_final=1.0 if fast else 60.0)
+
+
+def _extreme(lo: float, hi: float):
+    logs = st.floats(-6, 6).map(lambda e: 10.0**e)
+    return st.one_of(st.sampled_from([lo, hi]), logs.filter(lambda v: lo <= v <= hi))
+
+
+@settings(max_examples=25, deadline=None)
+@given(data=st.data(), interaction=st.sampled_from(["all_pairs", "neighbor"]), mode=st.sampled_from(["P0", "P2"]))
+def test_fuzz_accepted_scenarios_simulate_finite_or_fail_clearly(data, interaction, mode):
+    """Any accepted value of any field (one or two at a time, at and inside the bounds): the
+    simulator either gives a finite state or raises its clear NonFiniteStateError, never a NaN
+    carried forward, an overflow or a division by zero."""
+    import torch
+
+    from swarm_env import Simulator
+    from swarm_env.simulator import NonFiniteStateError
+
+    fields = data.draw(st.lists(st.sampled_from(sorted(set(BOUNDS) - {"t_final", "dt"})), min_size=1, max_size=2,
+                                unique=True))
+    over = {f: data.draw(_extreme(*BOUNDS[f]), label=f) for f in fields}
+    try:
+        sc = load_scenario("small_20v5", t_final=2.0, mode=mode, interaction=interaction, **over)
+    except ScenarioError:
+        return  # a consistency rule (e.g. max(lambda) * dt <= 1), named in the message
+    sim = Simulator(sc, batch_size=2, seed=0)
+    try:
+        with torch.no_grad():
+            hist = sim.rollout(n_steps=min(40, sc.n_steps), reset=True)
+    except NonFiniteStateError as exc:
+        assert "NaN or infinite" in str(exc)
+        return
+    final = hist.final
+    for x in (final.attacker_pos, final.defender_pos, final.attacker_q, final.hvu_q):
+        assert torch.isfinite(x).all()
