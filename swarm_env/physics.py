@@ -285,40 +285,189 @@ def _pair_weights(r2: torch.Tensor, r_min_sq: float, cutoff_sq: float, r_zero: f
 
 
 def _evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
+    """The all-pairs kernel on one chunk: :func:`_pair_forward`, through :class:`_PairKernel` when a
+    gradient is needed (its hand-written backward saves three pair arrays instead of autograd's dozens)."""
+    args = (x, s, h, c_att, c_def, e_att, e_def)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in args):
+        return Evaluation(*_PairKernel.apply(p, *args))
+    with torch.no_grad():
+        return Evaluation(*_pair_forward(p, *args)[0])
+
+
+# One pass structure for every pair term. The "others" of attacker i are the K = N + M + 1 points
+# y = [attackers, defenders, HVU] (centred on the swarm): one (chunk, N, K) matrix of squared
+# distances from one matrix product (the Gram form with |x|^2 and |y|^2 as extra columns), one
+# pass each for the clamp, rsqrt and cut-offs, the pair weights p_ij with
+#   p = 1/r^2 - r0/r^3 (below the cut-off; r0 = d0 or s0) for attackers and defenders, p = 1/r (HVU),
+# and the force F_i = sum_j a_j p_ij (x_i - y_j) = x_i (P a)_i - (P (a y))_i from one more product,
+# a_j = -alpha_I c_j, -alpha_d c_k, -K (the leader pull is the HVU column). The damage terms use
+# the (N, M + 1) block [defenders, HVU] of the same matrix: both kernels (sigma_d and sigma_a) in
+# one (chunk, 2, N, M + 1) array; the HVU column has shooter weight 0 in the defenders' kernel.
+# Both matrix products take the small operand as a transposed (B, 4|5, K) array: MKL's batched
+# GEMM is ~6x faster in that layout than with a contiguous (B, K, 4) one.
+_SQRT_PI_2 = 2.0 / math.sqrt(math.pi)
+
+
+def _others(p: Params, x, s, h, c_att, c_def):
+    """Centred attackers xc (B, N, 3), the others y^T (B, 3, K) and their force weights a (B, K)."""
     centre = x.mean(1, keepdim=True)
     xc = x - centre
-    sc = s - centre
-    hc = h - centre[:, 0]
-    sq = (xc * xc).sum(-1)  # (B, N)
+    yt = torch.cat([xc, s - centre, h[:, None, :] - centre], 1).transpose(1, 2)
+    a = torch.cat([c_att * -p.alpha_i, c_def * -p.alpha_d, x.new_full((x.shape[0], 1), -p.k_leader)], 1)
+    return xc, yt, a
 
-    # cohesion: sum_j c_j g_I(r_ij) / r_ij (x_i - x_j) over j != i; the Gram form
-    # x_i sum_j w_ij c_j - sum_j w_ij c_j x_j comes from one bmm against [c x, c]
-    r2 = torch.baddbmm(sq[:, :, None] + sq[:, None, :], xc, xc.transpose(1, 2), alpha=-2.0)
-    r2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # j = i: excluded by the cut-off, inv = 0
-    w = _neg_pair_weights(r2, p.r_min_sq, p.d1_sq, p.d0)
-    ca = (-p.alpha_i * c_att)[..., None]
-    agg = torch.bmm(w, torch.cat([xc * ca, ca], -1))
-    force = xc * agg[..., 3:] - agg[..., :3]
 
-    # leader pull K h_i / |h_i| and HVU damage
-    hx = hc[:, None, :] - xc  # (B, N, 3)
-    rh2 = (hx * hx).sum(-1)
-    force = force + hx * (p.k_leader * rh2.clamp(min=p.r_min_sq).rsqrt())[..., None]
-    log_hvu = torch.log1p(_kernel(rh2 * p.kernel_a) * (-(p.lambda_a * p.dt) * e_att)).sum(-1)
+def _squared_distances(xc, yt):
+    """(B, N, K) |x_i - y_j|^2 in the Gram form, by one matrix product."""
+    sqy = (yt * yt).sum(1)  # (B, K)
+    one_n = xc.new_ones(xc.shape[0], xc.shape[1], 1)
+    xa = torch.cat([xc, sqy[:, : xc.shape[1], None], one_n], -1)  # (B, N, 5)
+    ya = torch.cat([yt * -2.0, sqy.new_ones(sqy.shape)[:, None], sqy[:, None]], 1)  # (B, 5, K)
+    return torch.bmm(xa, ya)
 
-    if s.shape[1] == 0:
-        return Evaluation(force, torch.zeros_like(sq), s.new_zeros(s.shape[:2]), log_hvu)
 
-    # attacker-defender pairs: repulsion (herding) and both damage rates
-    ss = (sc * sc).sum(-1)
-    r2 = torch.baddbmm(sq[:, :, None] + ss[:, None, :], xc, sc.transpose(1, 2), alpha=-2.0).clamp(min=0.0)
-    w = _neg_pair_weights(r2, p.r_min_sq, p.s0_sq, p.s0)
-    cd = (-p.alpha_d * c_def)[..., None]
-    agg = torch.bmm(w, torch.cat([sc * cd, cd], -1))
-    force = force + xc * agg[..., 3:] - agg[..., :3]
-    log_att = torch.log1p(_kernel(r2 * p.kernel_d) * (-(p.lambda_d * p.dt) * e_def)[:, None, :]).sum(-1)
-    log_def = torch.log1p(_kernel(r2 * p.kernel_a) * (-(p.lambda_a * p.dt) * e_att)[:, :, None]).sum(1)
-    return Evaluation(force, log_att, log_def, log_hvu)
+def _inverse_distances(p: Params, r2, n: int, m: int):
+    """1/r (r clamped at r_min), 0 beyond each block's cut-off and on the diagonal j = i."""
+    inv = r2.clamp(min=p.r_min_sq)
+    inv.diagonal(dim1=1, dim2=2).fill_(math.inf)  # j = i (the first N columns): excluded
+    inv.rsqrt_()
+    # the cut-off as a threshold on 1/r (r >= cutoff gives inv = 0 and so p = 0)
+    torch.nn.functional.threshold_(inv[..., :n], p.d1_sq**-0.5, 0.0)
+    torch.nn.functional.threshold_(inv[..., n : n + m], p.s0_sq**-0.5, 0.0)
+    return inv
+
+
+def _pair_weights_all(p: Params, inv, n: int, m: int):
+    """p_ij: 1/r^2 - r0/r^3 for attackers (r0 = d0) and defenders (r0 = s0), 1/r for the HVU."""
+    pw = inv * inv
+    pw[..., :n].addcmul_(pw[..., :n], inv[..., :n], value=-p.d0)
+    pw[..., n : n + m].addcmul_(pw[..., n : n + m], inv[..., n : n + m], value=-p.s0)
+    pw[..., n + m] = inv[..., n + m]
+    return pw
+
+
+def _damage_arrays(p: Params, r2, n: int):
+    """z (B, 2, N, M + 1): the capped erfc arguments of both kernels (sigma_d, sigma_a) on [defenders, HVU]."""
+    k = r2.new_tensor([p.kernel_d, p.kernel_a]).view(1, 2, 1, 1)
+    return torch.mul(r2[:, None, :, n:], k).clamp_(0.0, _ERFC_CAP.get(r2.dtype, 8.0))
+
+
+def _damage_weights(p: Params, e_att, e_def):
+    """-lambda e dt of the shooters: the defenders' (B, 1, M + 1) (0 for the HVU column), the attackers' (B, N, 1)."""
+    wd = torch.cat([e_def * -(p.lambda_d * p.dt), e_def.new_zeros(e_def.shape[0], 1)], 1)[:, None, :]
+    return wd, (e_att * -(p.lambda_a * p.dt))[:, :, None]
+
+
+def _pair_forward(p: Params, x, s, h, c_att, c_def, e_att, e_def, save: bool = False):
+    """(force, log_att, log_def, log_hvu) of one chunk, and (for the backward) what it keeps."""
+    n, m = x.shape[1], s.shape[1]
+    xc, yt, a = _others(p, x, s, h, c_att, c_def)
+    r2 = _squared_distances(xc, yt)
+    inv = _inverse_distances(p, r2, n, m)
+    pw = _pair_weights_all(p, inv, n, m)
+    vt = torch.cat([yt * a[:, None], a[:, None]], 1)  # (B, 4, K): [a y, a]
+    agg = torch.bmm(pw, vt.transpose(1, 2))  # (B, N, 4)
+    force = torch.addcmul(agg[..., :3].neg(), xc, agg[..., 3:])
+
+    z = _damage_arrays(p, r2, n)
+    del r2, pw
+    wd, wa = _damage_weights(p, e_att, e_def)
+    kern = torch.erfc(z) if save else z.erfc_()
+    t = torch.empty_like(kern)
+    torch.mul(kern[:, 0], wd, out=t[:, 0])
+    torch.mul(kern[:, 1], wa, out=t[:, 1])
+    t.log1p_()  # log(1 - lambda e dt Phi)
+    log_att = t[:, 0].sum(-1)
+    log_d = t[:, 1].sum(1)  # (B, M + 1)
+    out = (force, log_att, log_d[:, :m], log_d[:, m])
+    return out, ((xc, yt, a, agg, inv, z, kern, wd, wa) if save else None)
+
+
+class _PairKernel(torch.autograd.Function):
+    """:func:`_pair_forward` with its backward written out.
+
+    It keeps 1/r (B, N, K), the capped erfc arguments z and the kernel values (B, 2, N, M + 1), and
+    recomputes the rest: the backward is four matrix products and about a dozen elementwise passes
+    over the pair arrays. The centring is not differentiated: every output depends on differences
+    of positions only, so its contribution is zero (to rounding).
+    """
+
+    @staticmethod
+    def forward(ctx, p: Params, x, s, h, c_att, c_def, e_att, e_def):
+        with torch.no_grad():
+            out, saved = _pair_forward(p, x, s, h, c_att, c_def, e_att, e_def, save=True)
+        ctx.p, ctx.nm = p, (x.shape[1], s.shape[1])
+        ctx.save_for_backward(*saved)
+        return out
+
+    @staticmethod
+    def backward(ctx, g_force, g_log_att, g_log_def, g_log_hvu):
+        p, (n, m) = ctx.p, ctx.nm
+        xc, yt, a, agg, inv, z, kern, wd, wa = ctx.saved_tensors
+        g_force = torch.zeros_like(xc) if g_force is None else g_force
+        b = xc.shape[0]
+
+        # forces: F_i = sum_j a_j p_ij (x_i - y_j)
+        gfx = (g_force * xc).sum(-1, keepdim=True)  # (B, N, 1): gF_i . x_i
+        u = torch.cat([g_force, gfx], -1)  # (B, N, 4)
+        # d_ij = a_j (gF_i . x_i - gF_i . y_j) = a_j gF_i . (x_i - y_j)
+        d = torch.bmm(u, torch.cat([yt * -a[:, None], a[:, None]], 1))
+        pw = _pair_weights_all(p, inv, n, m)
+        q = torch.bmm(u.transpose(1, 2), pw)  # (B, 4, K): sum_i p_ij [gF_i, gF_i . x_i]
+        del pw
+        # dp/dr^2 (0 where r was clamped at r_min or beyond the cut-off): with v = 1/r,
+        # p = v^2 - r0 v^3 gives v^4 (1.5 r0 v - 1); p = v gives -v^3 / 2
+        inv_max = float(torch.tensor(p.r_min_sq, dtype=inv.dtype).rsqrt())
+        ng = torch.nn.functional.threshold(inv.neg(), -inv_max, 0.0)  # -v, 0 where clamped
+        g2 = ng * ng
+        gr = g2 * g2
+        gr[..., :n].addcmul_(gr[..., :n], ng[..., :n], value=1.5 * p.d0)  # v^4 - 1.5 r0 v^5 ...
+        gr[..., n : n + m].addcmul_(gr[..., n : n + m], ng[..., n : n + m], value=1.5 * p.s0)
+        torch.mul(g2[..., n + m], ng[..., n + m], out=gr[..., n + m]).mul_(-0.5)  # v^3 / 2 (ng = -v)
+        gr.neg_()  # dp/dr^2: -(v^4 - 1.5 r0 v^5) and -v^3 / 2
+        del g2, ng
+        gr.mul_(d)  # dL/dr^2 of the force terms
+        del d
+
+        # damage: L = log1p(t), t = Phi(z) w, z = r^2 k (capped)
+        g_ld = torch.cat([torch.zeros_like(wd[:, 0, :m]) if g_log_def is None else g_log_def,
+                          (torch.zeros_like(wd[:, 0, 0]) if g_log_hvu is None else g_log_hvu)[:, None]], 1)
+        g_la = torch.zeros_like(wa[..., 0]) if g_log_att is None else g_log_att
+        rr = torch.empty_like(kern)  # dL/dt = gL / (1 + t)
+        torch.addcmul(kern.new_ones(()), kern[:, 0], wd, out=rr[:, 0])
+        torch.addcmul(kern.new_ones(()), kern[:, 1], wa, out=rr[:, 1])
+        rr.reciprocal_()
+        rr[:, 0].mul_(g_la[:, :, None])
+        rr[:, 1].mul_(g_ld[:, None, :])
+        g_wd = (rr[:, 0] * kern[:, 0]).sum(1)  # (B, M + 1)
+        g_wa = (rr[:, 1] * kern[:, 1]).sum(-1)  # (B, N)
+        del kern
+        # dPhi/dz = -2/sqrt(pi) exp(-z^2), 0 where z was capped
+        ez = torch.mul(z, z).neg_()
+        torch.nn.functional.threshold_(ez, -_ERFC_CAP.get(ez.dtype, 8.0) ** 2, -math.inf)
+        ez.exp_().mul_(rr)
+        del rr
+        ez[:, 0].mul_(wd * (-_SQRT_PI_2 * p.kernel_d))
+        ez[:, 1].mul_(wa * (-_SQRT_PI_2 * p.kernel_a))
+        gr[..., n:].add_(ez.sum(1))
+        del ez
+
+        # r2_ij = |x_i - y_j|^2: dL/dx_i = 2 sum_j G_ij (x_i - y_j), dL/dy_j = -2 sum_i G_ij (x_i - y_j)
+        y1t = torch.cat([yt, yt.new_ones(b, 1, yt.shape[2])], 1)  # (B, 4, K)
+        gy_r = torch.bmm(gr, y1t.transpose(1, 2))  # (B, N, 4): [sum_j G_ij y_j, sum_j G_ij]
+        x1t = torch.cat([xc.transpose(1, 2), xc.new_ones(b, 1, n)], 1)  # (B, 4, N)
+        gx_r = torch.bmm(x1t, gr)  # (B, 4, K): [sum_i G_ij x_i, sum_i G_ij]
+        del gr
+        g_x = 2.0 * (xc * gy_r[..., 3:] - gy_r[..., :3]) + g_force * agg[..., 3:]
+        y = yt.transpose(1, 2)
+        g_y = 2.0 * (y * gx_r[:, 3, :, None] - gx_r[:, :3].transpose(1, 2)) - q[:, :3].transpose(1, 2) * a[..., None]
+        g_a = q[:, 3] - (y * q[:, :3].transpose(1, 2)).sum(-1)  # (B, K)
+        g_x = g_x + g_y[:, :n]
+        g_s, g_h = g_y[:, n : n + m], g_y[:, n + m]
+        g_ca, g_cd = g_a[:, :n] * -p.alpha_i, g_a[:, n : n + m] * -p.alpha_d
+        g_ea = g_wa * -(p.lambda_a * p.dt)
+        g_ed = g_wd[:, :m] * -(p.lambda_d * p.dt)
+        return None, g_x, g_s, g_h, g_ca, g_cd, g_ea, g_ed
 
 
 # -- exact hazards in log space (the gradient-based optimisers' objective) ---------------------
