@@ -50,6 +50,8 @@ class RecedingHorizonController:
         order: Bernstein order of the re-planned rest (default: the plan's, else 15).
         lr, lr_final: Adam's step, in position units (cosine decay over ``iters``).
         objective, w_attackers, w_defenders: as :class:`agents.optimizer.TrajectoryObjective`.
+        window: prediction horizon in seconds (the objective looks this far ahead; the plan
+            still spans the rest of the engagement); None: to t_final.
         min_horizon: no re-plan when less than this many seconds remain.
         omega: bandwidth of the tracking feedback (:class:`PlanTracker`).
         check_start: as :class:`PlanTracker` (False: a plan from another layout is tracked from
@@ -62,7 +64,8 @@ class RecedingHorizonController:
     def __init__(self, plan: BernsteinTrajectory | None = None, replan_every: float = 5.0, iters: int = 3,
                  mode: str = "P2", order: int | None = None, lr: float = 0.3, lr_final: float | None = None,
                  objective: str = "log_hazard", w_attackers: float | None = None, w_defenders: float = 0.0,
-                 min_horizon: float = 2.0, omega: float = 1.0, check_start: bool = True) -> None:
+                 window: float | None = 20.0, min_horizon: float = 2.0, omega: float = 1.0,
+                 check_start: bool = True) -> None:
         if not replan_every > 0:
             raise ValueError(f"replan_every must be > 0 seconds, got {replan_every!r}")
         if isinstance(iters, bool) or not isinstance(iters, int) or iters < 0:
@@ -79,6 +82,7 @@ class RecedingHorizonController:
         self.lr = lr
         self.lr_final = lr if lr_final is None else lr_final
         self.objective, self.w_attackers, self.w_defenders = objective, w_attackers, w_defenders
+        self.window = None if window is None else float(window)
         self.min_horizon = float(min_horizon)
         self.tracker = PlanTracker(plan, omega=omega, check_start=check_start)
         self.stats: list[dict[str, Any]] = []
@@ -102,10 +106,10 @@ class RecedingHorizonController:
         return self.tracker(state)
 
     # -- re-planning ---------------------------------------------------------------------------
-    def _objective(self, state: SimState) -> TrajectoryObjective:
+    def _objective(self, state: SimState, window: float | None = None) -> TrajectoryObjective:
         return TrajectoryObjective.from_state(self.scenario, state, self.mode, self.order, dtype=state.defender_pos.dtype,
                                               w_attackers=self.w_attackers, w_defenders=self.w_defenders,
-                                              objective=self.objective, shared=False)
+                                              objective=self.objective, shared=False, window=window)
 
     def _initial_guess(self, state: SimState) -> None:
         """Each engagement's best heuristic rest-to-rest plan (one batched rollout per guess)."""
@@ -117,20 +121,38 @@ class RecedingHorizonController:
                                rollouts=obj.n_evals))
 
     def replan(self, state: SimState) -> None:
-        """Re-optimise every engagement's rest of plan from ``state`` (one batched optimisation)."""
+        """Re-optimise every engagement's rest of plan from ``state`` (one batched optimisation).
+
+        Engagements in the same state (the same layout with the same agents destroyed so far:
+        every P0 realisation before the first loss) are planned once: one representative per
+        distinct state, the plan shared by the group. Engagements whose HVU is destroyed or
+        whose attackers are all gone keep their plan (nothing is left to decide).
+        """
         t0 = time.perf_counter()
         t_r = float(state.step[0]) * self._dt
-        obj = self._objective(state)
-        old = self.tracker.control_points.detach().double().cpu().numpy()  # (B, M, n_old + 1, 3)
+        old = self.tracker.control_points.detach().double().cpu().numpy()  # (B, M, n + 1, 3)
         tau = (t_r - self.tracker.t_start) / (self.scenario.t_final - self.tracker.t_start)
-        warm = subdivide(old, min(max(tau, 0.0), 1.0), axis=-2)  # the rest of the plan, same order
-        x0 = obj.projection(warm[..., 2:, :])
-        j0, _, info0 = obj.evaluate(x0)
-        st = adam_iterations(obj, AdamState.start(x0, j0, info0), self.iters, self.lr, self.lr_final)
-        self.tracker.set_plans(obj.control_points(st.best_x), t_r)
-        self.stats.append(dict(t=t_r, kind="replan", wall_s=time.perf_counter() - t0, batch=obj.batch_size,
-                               rollouts=obj.n_evals, improved=float(np.mean(st.best_loss < j0 - 1e-9)),
-                               objective_before=float(np.mean(j0)), objective_after=float(np.mean(st.best_loss))))
+        warm = subdivide(old, min(max(tau, 0.0), 1.0), axis=-2)  # the rest of every plan, same order
+        reps, inverse, live = _distinct_states(state)
+        new = warm.copy()
+        info: dict[str, Any] = dict(t=t_r, kind="replan", batch=state.step.shape[0], planned=len(reps))
+        if len(reps):
+            sub = state.index(torch.as_tensor(reps))
+            obj = self._objective(sub, self.window)
+            x0 = obj.projection(warm[reps][..., 2:, :])
+            j0, _, info0 = obj.evaluate(x0)
+            st = adam_iterations(obj, AdamState.start(x0, j0, info0), self.iters, self.lr, self.lr_final)
+            planned = obj.control_points(st.best_x)  # (G, M, n + 1, 3)
+            new[live] = planned[inverse[live]]
+            info.update(rollouts=obj.n_evals, improved=float(np.mean(st.best_loss < j0 - 1e-9)),
+                        objective_before=float(np.mean(j0)), objective_after=float(np.mean(st.best_loss)))
+        # a kept plan continues from the measured state too: its first two points are re-fixed
+        pos = state.defender_pos.detach().double().cpu().numpy()
+        vel = state.defender_vel.detach().double().cpu().numpy()
+        new[:, :, 0], new[:, :, 1] = pos, pos + vel * ((self.scenario.t_final - t_r) / self.order)
+        self.tracker.set_plans(new, t_r)
+        info["wall_s"] = time.perf_counter() - t0
+        self.stats.append(info)
 
     def cost_summary(self) -> dict[str, float]:
         """Re-plan compute of the last run: total wall seconds, per engagement, number of re-plans."""
@@ -138,3 +160,35 @@ class RecedingHorizonController:
         b = max([s["batch"] for s in self.stats], default=1)
         return dict(replans=sum(s["kind"] == "replan" for s in self.stats), replan_wall_s=wall,
                     replan_s_per_engagement=wall / b)
+
+
+def _distinct_states(state: SimState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One representative per distinct engagement state, among engagements with something to decide.
+
+    Returns ``(reps, inverse, live)``: indices of the representatives, each engagement's group
+    (index into ``reps``; meaningless where not ``live``) and the mask of engagements with a
+    living HVU and at least one living attacker. States are grouped by their alive flags and
+    then checked to be equal in every position and velocity (a group that is not is split into
+    single engagements).
+    """
+    alive_a = state.attacker_alive & (state.attacker_q > 0)
+    live = ((state.hvu_q > 0) & alive_a.any(-1)).cpu().numpy()
+    b = live.shape[0]
+    inverse = np.zeros(b, dtype=np.int64)
+    idx = np.flatnonzero(live)
+    if not idx.size:
+        return idx, inverse, live
+    key = torch.cat([alive_a, state.defender_alive & (state.defender_q > 0)], 1)[torch.as_tensor(idx)]
+    _, inv = torch.unique(key, dim=0, return_inverse=True)
+    inv = inv.cpu().numpy()
+    reps_local = np.array([np.flatnonzero(inv == g)[0] for g in range(inv.max() + 1)])
+    reps = idx[reps_local]
+    members = state.index(torch.as_tensor(idx))
+    rep_of = torch.as_tensor(reps_local[inv])
+    same = all(bool(torch.equal(getattr(members, f), getattr(members, f)[rep_of]))
+               for f in ("attacker_pos", "attacker_vel", "defender_pos", "defender_vel"))
+    if not same:  # identical flags, different histories: plan every engagement on its own
+        inverse[idx] = np.arange(idx.size)
+        return idx, inverse, live
+    inverse[idx] = inv
+    return reps, inverse, live

@@ -278,11 +278,14 @@ class TrajectoryObjective:
     @classmethod
     def from_state(cls, scenario: Scenario, state: SimState, mode: str = "P2", order: int = 15,
                    dtype: torch.dtype = torch.float32, w_attackers: float | None = None, w_defenders: float = 0.0,
-                   objective: str = "log_hazard", shared: bool = False) -> TrajectoryObjective:
+                   objective: str = "log_hazard", shared: bool = False,
+                   window: float | None = None) -> TrajectoryObjective:
         """Plans from measured engagement states (all at the same step), one per engagement.
 
         P0 states enter as they are: their alive flags are Q in {0, 1}, which P1-P3 read as
-        "destroyed" (Q = 0 gives c = e = 0: no force, no fire) or "intact".
+        "destroyed" (Q = 0 gives c = e = 0: no force, no fire) or "intact". ``window``: the
+        plans span the rest of the engagement, but the objective is evaluated over the next
+        ``window`` seconds only (a prediction horizon; None: to t_final).
         """
         sc = _check_mode(scenario, mode)
         steps = state.step
@@ -300,13 +303,13 @@ class TrajectoryObjective:
                              "hvu_alive": torch.ones_like(st.hvu_alive)})
         sim.set_state(st)
         obj = cls.__new__(cls)
-        obj._setup(sim, st, order, w_attackers, w_defenders, objective, shared)
+        obj._setup(sim, st, order, w_attackers, w_defenders, objective, shared, window)
         obj.layout_seed, obj.attacker_layouts = None, None
         obj.attacker_pos, obj.defender_pos = st.attacker_pos.double(), st.defender_pos.double()
         return obj
 
     def _setup(self, sim: Simulator, state: SimState, order: int, w_attackers: float | None, w_defenders: float,
-               objective: str, shared: bool) -> None:
+               objective: str, shared: bool, window: float | None = None) -> None:
         if objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
         self.sim, self.start, self.scenario = sim, state, sim.scenario
@@ -332,7 +335,9 @@ class TrajectoryObjective:
                 raise ValueError("a shared plan needs the defenders to start alike in every engagement")
             fixed = fixed[0]
         self.fixed = fixed
-        tau = (np.arange(self.n_steps + 1) * sc.dt) / self.horizon
+        # the steps the objective looks at: all that remain, or a prediction window
+        self.n_eval_steps = self.n_steps if window is None else max(1, min(self.n_steps, round(window / sc.dt)))
+        tau = (np.arange(self.n_eval_steps + 1) * sc.dt) / self.horizon
         self._basis = torch.as_tensor(basis(n, np.clip(tau, 0, 1)), dtype=self.dtype, device=sim.device)
         self._fixed_t = torch.as_tensor(fixed, dtype=self.dtype, device=sim.device)
         self.projection = TrajectoryProjection(n, self.horizon, sc.defender_max_accel, sc.defender_max_speed, fixed)
