@@ -317,11 +317,13 @@ def _others(p: Params, x, s, h, c_att, c_def):
     return xc, yt, a
 
 
-def _squared_distances(xc, yt):
-    """(B, N, K) |x_i - y_j|^2 in the Gram form, by one matrix product."""
+def _squared_distances(xc, yt, sq_x=None):
+    """(B, N, K) |x_i - y_j|^2 in the Gram form, by one matrix product (sq_x: |x_i|^2, by default
+    that of the first N points y)."""
     sqy = (yt * yt).sum(1)  # (B, K)
+    sq_x = sqy[:, : xc.shape[1]] if sq_x is None else sq_x
     one_n = xc.new_ones(xc.shape[0], xc.shape[1], 1)
-    xa = torch.cat([xc, sqy[:, : xc.shape[1], None], one_n], -1)  # (B, N, 5)
+    xa = torch.cat([xc, sq_x[..., None], one_n], -1)  # (B, N, 5)
     ya = torch.cat([yt * -2.0, sqy.new_ones(sqy.shape)[:, None], sqy[:, None]], 1)  # (B, 5, K)
     return torch.bmm(xa, ya)
 
@@ -358,6 +360,19 @@ def _damage_weights(p: Params, e_att, e_def):
     return wd, (e_att * -(p.lambda_a * p.dt))[:, :, None]
 
 
+def _log1p_(t, bound: float):
+    """log1p(t) in place, for t in [-bound, 0]: in float32 with bound <= 0.01 by its series
+    t (1 - t/2 + t^2/3 - t^3/4) (relative error below bound^4 / 5 = 2e-9, under float32 rounding;
+    four fused multiply-adds instead of a transcendental), else ``log1p``."""
+    if t.dtype != torch.float32 or bound > 0.01:
+        return t.log1p_()
+    c = lambda v: t.new_tensor(v)  # noqa: E731
+    q = torch.addcmul(c(1.0 / 3.0), t, c(-0.25))
+    torch.addcmul(c(-0.5), t, q, out=q)
+    torch.addcmul(c(1.0), t, q, out=q)
+    return t.mul_(q)
+
+
 def _pair_forward(p: Params, x, s, h, c_att, c_def, e_att, e_def, save: bool = False):
     """(force, log_att, log_def, log_hvu) of one chunk, and (for the backward) what it keeps."""
     n, m = x.shape[1], s.shape[1]
@@ -376,7 +391,7 @@ def _pair_forward(p: Params, x, s, h, c_att, c_def, e_att, e_def, save: bool = F
     t = torch.empty_like(kern)
     torch.mul(kern[:, 0], wd, out=t[:, 0])
     torch.mul(kern[:, 1], wa, out=t[:, 1])
-    t.log1p_()  # log(1 - lambda e dt Phi)
+    _log1p_(t, max(p.lambda_a, p.lambda_d) * p.dt)  # log(1 - lambda e dt Phi)
     log_att = t[:, 0].sum(-1)
     log_d = t[:, 1].sum(1)  # (B, M + 1)
     out = (force, log_att, log_d[:, :m], log_d[:, m])
@@ -536,8 +551,7 @@ def log_hazards(p: Params, x: torch.Tensor, s: torch.Tensor, h: torch.Tensor, e_
         return log_hvu, torch.full_like(l_hvu, LOG_ZERO)
     centre = x.mean(1, keepdim=True)  # Gram form on centred coordinates, as in the forward kernel
     xc, sc = x - centre, s - centre
-    r2 = torch.baddbmm((xc * xc).sum(-1)[:, :, None] + (sc * sc).sum(-1)[:, None, :], xc, sc.transpose(1, 2),
-                       alpha=-2.0).clamp(min=0.0)
+    r2 = _squared_distances(xc, sc.transpose(1, 2), (xc * xc).sum(-1)).clamp_(min=0.0)
     l_att = log_pair_hazard(_log_weight(e_def, p.lambda_d * p.dt)[:, None, :], r2 * p.kernel_d, p.lambda_d * p.dt)
     return log_hvu, torch.logsumexp(l_att, -1).clamp(min=LOG_ZERO)
 
