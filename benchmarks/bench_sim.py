@@ -5,9 +5,11 @@ Run:  python benchmarks/bench_sim.py [--scenario paper_100v25] [--batches 1 64 1
 
 For each mode and batch size B it times a forward rollout under ``torch.no_grad`` (best of
 ``--repeats``), and for P2 the forward + backward pass of the gradient of -log Q_0 with respect
-to a prescribed defender trajectory. In the same process it times the plain per-engagement NumPy
-implementation (:mod:`swarm_env.reference`, one force evaluation per step, vectorised over
-agents) so that speed is also reported as a ratio, which is robust to the machine's noise.
+to a prescribed defender trajectory. In the same process it times the vectorised NumPy peer
+(:mod:`benchmarks.numpy_peer`: one engagement, (N, N) and (N, M) arrays, no Python loop over agents,
+the simulator's dtype; checked against :mod:`swarm_env.reference` first) so that speed is also
+reported as a ratio ("x NumPy"), which is robust to the machine's noise; the loop-style oracle
+:mod:`swarm_env.reference` is timed too, for reference.
 """
 
 from __future__ import annotations
@@ -15,11 +17,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from numpy_peer import NumpyPeer, check_against_reference
 
 from swarm_env import MODES, Simulator, load_scenario
 from swarm_env.reference import RefState, reference_step
@@ -74,19 +80,39 @@ def bench_backward(sc, b: int, repeats: int, dtype, steps: int) -> tuple[float, 
     return _best(lambda: fwd(False), repeats) / steps, _best(lambda: fwd(True), repeats) / steps
 
 
-def bench_numpy(sc, repeats: int) -> float:
-    """Seconds per step of one engagement in the NumPy reference."""
+def _engagement_state(sc):
+    """The P2 state of engagement 0, 400 steps into the engagement, as float64 NumPy arrays."""
     sim = Simulator(sc, 1, seed=0, dtype=torch.float64, mode="P2")
-    s = sim.reset()
+    sim.reset()
     sim.rollout(n_steps=400)
     s = sim.state
     g = lambda t: t[0].numpy().astype(float)  # noqa: E731
-    st = RefState(g(s.attacker_pos), g(s.attacker_vel), g(s.attacker_q), g(s.attacker_alive).astype(bool),
-                  g(s.defender_pos), g(s.defender_vel), g(s.defender_q), g(s.defender_alive).astype(bool),
-                  g(s.hvu_pos), float(s.hvu_q[0]), True)
+    return (g(s.attacker_pos), g(s.attacker_vel), g(s.attacker_q), g(s.attacker_alive).astype(bool),
+            g(s.defender_pos), g(s.defender_vel), g(s.defender_q), g(s.defender_alive).astype(bool),
+            g(s.hvu_pos), float(s.hvu_q[0]), True)
+
+
+def bench_numpy(sc, repeats: int, dtype=np.float32) -> float:
+    """Seconds per step of one engagement in the vectorised NumPy peer (P2, the same window)."""
+    sc2 = sc.replace(mode="P2")
+    peer = NumpyPeer(sc2, dtype)
+    st = peer.state(*_engagement_state(sc))
+    u = np.zeros((sc.n_defenders, 3))
+    steps = 30
+
+    def run():
+        x = st
+        for _ in range(steps):
+            x = peer.step(x, u)
+
+    return _best(run, repeats) / steps
+
+
+def bench_reference(sc, repeats: int) -> float:
+    """Seconds per step of one engagement in the loop-style oracle :mod:`swarm_env.reference`."""
     sc2 = sc.replace(mode="P2")
     u = np.zeros((sc.n_defenders, 3))
-    st = reference_step(sc2, st, u)  # caches F
+    st = reference_step(sc2, RefState(*_engagement_state(sc)), u)  # caches F
     steps = 30
 
     def run():
@@ -115,8 +141,14 @@ def main(argv: list[str] | None = None) -> dict:
     agents = sc.n_attackers + sc.n_defenders
     print(f"{sc.name}: N={sc.n_attackers}, M={sc.n_defenders}, {args.dtype}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
-    np_step = bench_numpy(sc, args.repeats)
-    print(f"NumPy per-engagement reference: {1 / np_step:,.0f} engagement-steps/s ({agents / np_step:,.0f} agent-steps/s)\n")
+    worst = check_against_reference(sc.replace(mode="P2"), steps=10, into=400)
+    if worst > 1e-9:
+        raise SystemExit(f"the NumPy peer disagrees with swarm_env.reference (relative {worst:.1e})")
+    np_step = bench_numpy(sc, args.repeats, np.dtype(args.dtype))
+    ref_step = bench_reference(sc, args.repeats)
+    print(f"NumPy peer (vectorised, {args.dtype}; agrees with swarm_env.reference to {worst:.0e}): "
+          f"{1 / np_step:,.0f} engagement-steps/s ({agents / np_step:,.0f} agent-steps/s); "
+          f"loop-style reference: {1 / ref_step:,.0f} engagement-steps/s\n")
     rows = []
     hdr = f"{'mode':<5} {'B':>5} {'pass':<8} {'engagement-steps/s':>19} {'agent-steps/s':>15} {'x NumPy':>9}"
     print(hdr)
@@ -150,7 +182,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{'P2':<5} {b:>5} {'fwd+bwd':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} "
               f"{r['speedup_vs_numpy']:>9.1f}   (fwd+bwd / fwd = {fb / f:.2f})")
     result = {"scenario": sc.name, "dtype": args.dtype, "torch": torch.__version__, "threads": torch.get_num_threads(),
-              "numpy_engagement_steps_per_s": 1 / np_step, "rows": rows}
+              "numpy_engagement_steps_per_s": 1 / np_step,
+              "numpy_peer": "benchmarks/numpy_peer.py", "reference_engagement_steps_per_s": 1 / ref_step, "rows": rows}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
