@@ -5,7 +5,8 @@
   closed-loop heuristics;
 * :class:`~agents.trajectory.TrajectoryController` — open-loop Bernstein trajectories
   (:mod:`agents.bernstein`, optimised by :mod:`agents.optimizer`);
-* :class:`~agents.policy.PolicyController` — trained Stable-Baselines3 policies.
+* :class:`~agents.policy.PolicyController` — trained Stable-Baselines3 policies;
+* :class:`~agents.apg.APGController` — policies trained through the simulator (``algo: apg``).
 
 :func:`resolve_controller` turns a user's ``--controller`` spec (a name, a trajectory file, a
 training run folder or model file) into one of them.
@@ -27,10 +28,18 @@ register_name("screen", lambda scenario: ScreenFormation())
 
 @register_resolver
 def _trained_policy(spec: str, scenario):
-    """A ``swarm train`` run folder, or its ``policy.pt`` (or ``model.zip``: read as its sibling policy.pt)."""
+    """A ``swarm train`` run folder, or its ``policy.pt`` (or ``model.zip``: read as its sibling policy.pt);
+    an ``algo: apg`` run gives an :class:`~agents.apg.APGController`."""
+    import yaml
+
     from .policy import PolicyController, is_run_folder
 
     p = Path(spec)
     if not p.exists() or not (p.suffix in (".zip", ".pt") or p.is_dir()) or not is_run_folder(p):
         return None
+    raw = yaml.safe_load(((p.parent if p.is_file() else p) / "config.yaml").read_text())
+    if isinstance(raw, dict) and isinstance(raw.get("train"), dict) and raw["train"].get("algo") == "apg":
+        from .apg import APGController
+
+        return APGController.load(p)
     return PolicyController.load(p)

@@ -87,6 +87,8 @@ __all__ = [
     "best_guess",
     "fit_move",
     "heuristic_guesses",
+    "log_hazard_objective",
+    "log_hazard_terms",
     "optimize_layouts",
     "optimize_trajectories",
 ]
@@ -233,6 +235,25 @@ class TrajectoryProjection:
 
 
 # -- objective -----------------------------------------------------------------------------------
+def log_hazard_terms(log_h0: torch.Tensor, attacker_log_hazard: torch.Tensor, log_q_att0: torch.Tensor,
+                     lost: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The pieces of the ``log_hazard`` J per engagement, each (B,): ``log_h0``, ``log_d``, ``lost``.
+
+    Args:
+        log_h0: (B,) log of the HVU's accumulated hazard (``Rollout.hvu_log_hazard[-1]``).
+        attacker_log_hazard: (B, N) log of each attacker's accumulated hazard.
+        log_q_att0: (B, N) log Q^A_i at the start (-1e30 for an attacker already destroyed).
+        lost: (B,) defender Q lost, sum_k (Q^D_k(t_0) - Q^D_k(t_f)).
+    """
+    log_d = torch.logsumexp(log_q_att0 + log1mexp_of_log(attacker_log_hazard), -1)
+    return dict(log_h0=log_h0, log_d=log_d, lost=lost)
+
+
+def log_hazard_objective(terms: dict[str, torch.Tensor], w_attackers: float, w_defenders: float) -> torch.Tensor:
+    """(B,) J = log H_0 - w_att log D + w_def * lost of each engagement (:func:`log_hazard_terms`)."""
+    return terms["log_h0"] - w_attackers * terms["log_d"] + w_defenders * terms["lost"]
+
+
 class TrajectoryObjective:
     """J of plans under one deterministic mode, with its gradient through the simulator, batched.
 
@@ -398,9 +419,7 @@ class TrajectoryObjective:
         """Per-engagement pieces of J, each (B,)."""
         lost = (self._q_def0 - h.defender_q[-1]).sum(-1)
         if self.objective == "log_hazard":
-            log_h0 = h.hvu_log_hazard[-1]
-            log_d = torch.logsumexp(self._log_q_att0 + log1mexp_of_log(h.attacker_log_hazard), -1)
-            return dict(log_h0=log_h0, log_d=log_d, lost=lost)
+            return log_hazard_terms(h.hvu_log_hazard[-1], h.attacker_log_hazard, self._log_q_att0, lost)
         return dict(h0=h.hvu_log_q[0] - h.hvu_log_q[-1], survivors=h.attacker_q[-1].sum(-1), lost=lost)
 
     def _losses(self, h: Rollout) -> torch.Tensor:
@@ -413,7 +432,7 @@ class TrajectoryObjective:
                 lh = torch.logsumexp(torch.where(act, t["log_h0"], -1e30), 0) - k
                 ld = torch.logsumexp(torch.where(act, t["log_d"], -1e30), 0) - k
                 return (lh - self.w_attackers * ld + self.w_defenders * (t["lost"] * act).sum() / max(1, int(act.sum())))[None]
-            j = t["log_h0"] - self.w_attackers * t["log_d"] + self.w_defenders * t["lost"]
+            j = log_hazard_objective(t, self.w_attackers, self.w_defenders)
         else:
             j = t["h0"] + self.w_attackers * t["survivors"] + self.w_defenders * t["lost"]
             if self.shared:
@@ -739,6 +758,10 @@ class OptimizeConfig:
             raise ValueError(f"time_limit must be a positive number of seconds or None, got {self.time_limit!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        for name in ("w_attackers", "w_defenders"):
+            w = getattr(self, name)
+            if w is not None and not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {w!r}")
         if not self.starts:
             raise ValueError("starts: give at least one of 'heuristic', 'stationary'")
         bad = [s for s in self.starts if s not in ("heuristic", "stationary")]

@@ -32,7 +32,7 @@ from swarm_env.observations import ObservationSpec, defender_observations, globa
 from swarm_env.validation import read_npz
 
 __all__ = ["PolicyController", "build_sb3_policy", "is_run_folder", "load_normalization", "load_policy_file",
-           "sb3_policy_kwargs"]
+           "read_run_config", "sb3_policy_kwargs"]
 
 POLICY_FORMAT = "swarm-engage policy v1"
 #: what the ``--help`` of every command taking a run folder says about SB3 zips
@@ -41,6 +41,18 @@ SB3_ZIP_NOTE = ("a `swarm train` run folder is loaded from its own policy.pt and
 NORM_FORMAT = "swarm-engage vecnormalize v1"
 _NORM_KEYS = ("obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_count", "clip_obs", "clip_reward",
               "gamma", "epsilon", "norm_obs", "norm_reward")
+
+
+def read_run_config(path: str | Path) -> tuple[Path, Path, Any]:
+    """``(path, its run folder, the folder's TrainConfig)`` for a run folder or a file inside one."""
+    from train.config import TrainConfig
+
+    p = Path(path)
+    folder = p.parent if p.is_file() else p
+    if not (folder / "config.yaml").exists():
+        raise FileNotFoundError(f"{folder}: no config.yaml (not a `swarm train` run folder)")
+    raw = yaml.safe_load((folder / "config.yaml").read_text())
+    return p, folder, TrainConfig(**raw.get("train", raw))
 
 
 def is_run_folder(path: str | Path) -> bool:
@@ -181,14 +193,9 @@ class PolicyController:
         ``best_policy.pt``; the zip itself (SB3's format, whose cloudpickle payload runs code when
         loaded) is opened only with ``trust_sb3_zip=True``, for a zip from a source you trust.
         """
-        from train.config import TrainConfig, algo_class
+        from train.config import algo_class
 
-        p = Path(path)
-        folder = p.parent if p.is_file() else p
-        if not (folder / "config.yaml").exists():
-            raise FileNotFoundError(f"{folder}: no config.yaml (not a `swarm train` run folder)")
-        raw = yaml.safe_load((folder / "config.yaml").read_text())
-        cfg = TrainConfig(**raw.get("train", raw))
+        p, folder, cfg = read_run_config(path)
         if p.is_file():
             tail = next((t for t in ("model.zip", "policy.pt") if p.name.endswith(t)), None)
             if tail is None:

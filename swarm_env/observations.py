@@ -21,6 +21,11 @@ slice                       size   content
 ``defenders``               8 k_d  the k_d nearest other living defenders, same layout
 ==========================  =====  ===========================================================
 
+Opt-in plan features (``plan_observations``, shape (B, M, 12), for policies that correct a
+Bernstein plan): the plan's position and velocity offsets from the defender now and
+``lookahead`` seconds ahead, (s*(t) - s, w*(t) - w, s*(t + tau) - s, w*(t + tau) - w), scaled and
+clipped like the rest. They are appended by whoever holds the plan; the table above is unchanged.
+
 "Living" means the alive flag (P0: not destroyed, P3: above the threshold; in P1 and P2 every
 agent lives). The global state (``global_state``, shape (B, state_dim)) is ``hvu_q``,
 ``time_left``, then every attacker and every defender in index order as (position relative to
@@ -39,10 +44,14 @@ from gymnasium import spaces
 from .scenario import Scenario
 from .simulator import SimState
 
-__all__ = ["ENTITY_FEATURES", "ObservationSpec", "defender_observations", "global_state"]
+__all__ = ["ENTITY_FEATURES", "PLAN_FEATURES", "ObservationSpec", "defender_observations", "global_state",
+           "plan_observations"]
 
 ENTITY_FEATURES = 8
 """Features per observed entity: relative position (3), relative velocity (3), Q, presence."""
+
+PLAN_FEATURES = 12
+"""Plan features per defender: position and velocity offsets to the plan, now and a little ahead."""
 
 _OWN = 9
 
@@ -212,3 +221,16 @@ def global_state(state: SimState, spec: ObservationSpec) -> torch.Tensor:
     att = _entities(state.attacker_pos, state.attacker_vel, state.attacker_q, state.attacker_alive, state.hvu_pos, spec)
     dfd = _entities(state.defender_pos, state.defender_vel, state.defender_q, state.defender_alive, state.hvu_pos, spec)
     return torch.cat([head, att, dfd], dim=-1)
+
+
+def plan_observations(state: SimState, spec: ObservationSpec, pos_now: torch.Tensor, vel_now: torch.Tensor,
+                      pos_ahead: torch.Tensor, vel_ahead: torch.Tensor) -> torch.Tensor:
+    """Plan features (B, M, PLAN_FEATURES): offsets of the planned positions / velocities (B, M, 3 each,
+    now and ahead) from the defenders' own, scaled by ``pos_scale / 10`` (deviations from a plan are
+    small next to the arena) / ``vel_scale`` and clipped."""
+    c = spec.clip
+    dp, dv = state.defender_pos, state.defender_vel
+    unit = spec.pos_scale / 10.0
+    return torch.cat([((pos_now - dp) / unit).clamp(-c, c), ((vel_now - dv) / spec.vel_scale).clamp(-c, c),
+                      ((pos_ahead - dp) / unit).clamp(-c, c), ((vel_ahead - dv) / spec.vel_scale).clamp(-c, c)],
+                     dim=-1)

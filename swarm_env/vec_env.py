@@ -19,6 +19,12 @@ stream, exactly what ``ParallelEnv.reset()`` does). An end at t_f (or ``max_cycl
 separate ParallelEnvs reset with seeds ``s, s + 1, ...`` and fed the same actions;
 ``PPO(..., seed=s)`` therefore repeats exactly. Works under ``VecMonitor`` and ``VecNormalize``.
 
+Fixed layouts (opt-in, for policies tied to one deployment such as a residual on a Bernstein
+plan): ``layout_seed=s`` starts every engagement from ``initial_layout(scenario, s)`` (the P0 draws
+still differ by episode); with ``attacker_layouts=[...]`` as well, the defenders are ``s``'s and
+the attackers come from the listed layout seeds, engagement b taking layout
+``(b + B * e) % L`` at its e-th reset (the layout set of :func:`train.evaluation.layout_set`).
+
 Requires t_final to be a multiple of ``action_repeat * dt`` (every engagement then takes the same
 number of physics steps in every decision); the B = 1 environments also handle a short last
 decision.
@@ -41,6 +47,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 from . import rng
 from .episode import EngagementCore, make_config, summary_dict
 from .observations import defender_observations, global_state
+from .simulator import initial_layout
 from .validation import as_real_array, check_seed
 
 __all__ = ["HVUDefenseVecEnv", "make_vec_env"]
@@ -56,11 +63,14 @@ class HVUDefenseVecEnv(VecEnv):
         layout: "shared" (B * M slots) or "centralised" (B slots).
         seed: seed of the simulator until ``seed()`` is called (None: OS entropy).
         render_mode: None or "rgb_array" (``render()`` shows engagement 0).
+        layout_seed: start every engagement from this seed's layout (None: each its own).
+        attacker_layouts: seeds of attacker layouts faced by ``layout_seed``'s defenders.
         **kwargs: the environment keyword arguments of :func:`swarm_env.hvu_defense_v0.parallel_env`.
     """
 
     def __init__(self, n_envs: int = 8, layout: str = "shared", seed: int | None = None,
-                 render_mode: str | None = None, **kwargs: Any) -> None:
+                 render_mode: str | None = None, layout_seed: int | None = None,
+                 attacker_layouts: Sequence[int] | None = None, **kwargs: Any) -> None:
         if layout not in _LAYOUTS:
             raise ValueError(f"layout must be 'shared' or 'centralised', got {layout!r}")
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
@@ -81,6 +91,8 @@ class HVUDefenseVecEnv(VecEnv):
         self.n_defenders = sc.n_defenders
         self.render_mode = render_mode
         self._core = EngagementCore(self.config, batch_size=n_envs, seed=seed)
+        self._fixed = self._fixed_layouts(layout_seed, attacker_layouts)
+        self._layout_resets = torch.zeros(n_envs, dtype=torch.int64)
         spec = self.config.obs
         if self.layout == "shared":
             n_slots = n_envs * sc.n_defenders
@@ -94,6 +106,34 @@ class HVUDefenseVecEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self._engagement_seeds: list[int] | None = None
         self._renderer = None
+
+    def _fixed_layouts(self, layout_seed: int | None,
+                       attacker_layouts: Sequence[int] | None) -> tuple[torch.Tensor, torch.Tensor] | None:
+        if layout_seed is None:
+            if attacker_layouts is not None:
+                raise ValueError("attacker_layouts needs a layout_seed (whose defenders face every attacker layout)")
+            return None
+        layout_seed = check_seed(layout_seed, "layout_seed")
+        seeds = [layout_seed] if attacker_layouts is None else [check_seed(x, "attacker_layouts") for x in attacker_layouts]
+        if not seeds:
+            raise ValueError("attacker_layouts: give at least one layout seed")
+        sc, opts = self.scenario, dict(device=self.config.device, dtype=self.config.dtype)
+        dfd = initial_layout(sc, layout_seed, **opts)[1]
+        return torch.stack([initial_layout(sc, x, **opts)[0] for x in seeds]), dfd
+
+    def _reset_core(self, seed: Sequence[int] | None = None, env_ids: torch.Tensor | None = None):
+        """Reset engagements (all, or ``env_ids``), placing the fixed layouts when there are any."""
+        st = self._core.reset(seed, env_ids=env_ids)
+        if self._fixed is None:
+            return st
+        if seed is not None:  # a seeded reset repeats the layout sequence too
+            self._layout_resets.zero_()
+        ids = torch.arange(self.n_engagements) if env_ids is None else env_ids.cpu()
+        atts, dfd = self._fixed
+        pick = (ids + self.n_engagements * self._layout_resets[ids]) % atts.shape[0]
+        self._layout_resets[ids] += 1
+        # the core's reset set seeds, episode and decision counters; this one places the layout
+        return self._core.sim.reset(env_ids=env_ids, attacker_pos=atts[pick.to(atts.device)], defender_pos=dfd)
 
     # -- seeding ------------------------------------------------------------------------------
     def seed(self, seed: int | None = None) -> Sequence[int | None]:
@@ -129,7 +169,7 @@ class HVUDefenseVecEnv(VecEnv):
 
     # -- VecEnv API ---------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
-        self._core.reset(self._engagement_seeds)
+        self._reset_core(self._engagement_seeds)
         self._engagement_seeds = None
         self._reset_seeds()
         self._reset_options()
@@ -194,7 +234,7 @@ class HVUDefenseVecEnv(VecEnv):
                 }
         if bool(ended.any()):  # auto-reset: fresh observations of the reset engagements only
             ids = ended.nonzero().flatten()
-            st = self._core.reset(env_ids=ids)
+            st = self._reset_core(env_ids=ids)
             per = m if self.layout == "shared" else 1
             slots = (ids[:, None] * per + torch.arange(per)).reshape(-1).to(final_t.device)
             final_t = final_t.index_copy(0, slots, self._raw_obs(st.index(ids)).reshape(slots.numel(), -1))

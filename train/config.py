@@ -35,7 +35,8 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 from swarm_env import ScenarioError, load_scenario
 from swarm_env.scenario import config_root
 
-__all__ = ["ConfigError", "TrainConfig", "algo_class", "apply_overrides", "load_train_config", "read_config"]
+__all__ = ["ConfigError", "TrainConfig", "algo_class", "apply_overrides", "format_validation_error", "load_train_config",
+           "read_config"]
 
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 
@@ -81,6 +82,17 @@ class EnvSection(_Strict):
     shaping_defenders: NonNeg = 0.0
     max_cycles: PosInt | None = None
     obs_clip: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 10.0
+    # fixed layouts (a policy tied to one deployment, e.g. a residual on a plan): every engagement
+    # starts from layout_seed's defenders, facing its attackers or K sampled training layouts
+    # (swarm_env.rng.training_layout_seeds, never the held-out ones); evaluations use layout_seed too
+    layout_seed: NonNegInt | None = None
+    attacker_layouts: PosInt | None = None
+
+    @model_validator(mode="after")
+    def _check_layouts(self) -> EnvSection:
+        if self.attacker_layouts is not None and self.layout_seed is None:
+            raise ValueError("env.attacker_layouts needs env.layout_seed (whose defenders face the attacker layouts)")
+        return self
 
 
 class PolicySection(_Strict):
@@ -93,6 +105,9 @@ class PolicySection(_Strict):
 
     residual: str | None = None
     net_arch: list[PosInt] = [128, 128]
+    # seconds ahead of the plan features (swarm_env.observations.plan_observations) appended to the
+    # observation of a residual on a plan (residual: plan:PATH); None: no plan features
+    plan_lookahead: NonNeg | None = None
     activation: Literal["tanh", "relu"] = "tanh"
     log_std_init: Annotated[float, BeforeValidator(_num)] | None = None
 
@@ -129,6 +144,30 @@ class PretrainSection(_Strict):
     lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
 
 
+class APGSection(_Strict):
+    """Analytic policy gradients through the differentiable simulator (``algo: apg``, :mod:`train.apg`).
+
+    Each iteration rolls the policy out in ``layouts`` engagements (the batch: attacker layouts
+    against the defenders of ``env.layout_seed``, default 0) in ``mode`` from t = 0 to t_f, and
+    takes one Adam step on the optimiser's J (:func:`agents.optimizer.log_hazard_objective`, the
+    mean over the batch). ``window``: physics steps after which the state is detached (truncated
+    backpropagation; None: through the whole engagement). For ``algo: apg``, ``eval.freq`` and
+    ``checkpoint.freq`` count iterations.
+    """
+
+    iterations: PosInt = 60
+    layouts: PosInt = 8  # attacker layouts per iteration (the batch)
+    layout_pool: PosInt = 64  # distinct training layouts cycled through (training_layout_seeds)
+    include_nominal: bool = True  # layout_seed's own attackers in every batch
+    mode: Literal["P1", "P2", "P3"] = "P2"
+    lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
+    lr_final: Annotated[float, BeforeValidator(_num), Field(gt=0)] | None = None  # cosine decay to it
+    grad_clip: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1.0
+    window: PosInt | None = None
+    w_attackers: NonNeg = 1.0
+    w_defenders: NonNeg = 0.0
+
+
 class CheckpointSection(_Strict):
     freq: NonNegInt = 100_000  # timesteps between checkpoints (0: only at the end)
     keep: PosInt = 3
@@ -139,7 +178,7 @@ class TrainConfig(_Strict):
     scenario: str = "small_20v5"
     scenario_overrides: dict[str, Any] = {}
     layout: Literal["shared", "centralised"] = "shared"
-    algo: Literal["ppo", "sac", "td3"] = "ppo"
+    algo: Literal["ppo", "sac", "td3", "apg"] = "ppo"
     algo_kwargs: dict[str, Any] = {}
     policy: PolicySection = PolicySection()
     env: EnvSection = EnvSection()
@@ -150,6 +189,7 @@ class TrainConfig(_Strict):
     eval: EvalSection = EvalSection()
     checkpoint: CheckpointSection = CheckpointSection()
     pretrain: PretrainSection | None = None
+    apg: APGSection = APGSection()
     device: str = "cpu"
     torch_threads: PosInt | None = None
 
@@ -166,6 +206,12 @@ class TrainConfig(_Strict):
             load_scenario(self.scenario, **self.scenario_overrides)
         except ScenarioError as exc:
             raise ValueError(f"scenario / scenario_overrides: {exc}") from None
+        if self.algo == "apg":
+            bad = [k for k, v in (("algo_kwargs", self.algo_kwargs), ("pretrain", self.pretrain)) if v]
+            if bad or self.layout != "shared":
+                raise ValueError("algo apg trains one policy shared by the defenders (layout: shared) with the apg: "
+                                 f"section's settings; remove {bad or ['layout']}")
+            return self
         cls = algo_class(self.algo)
         managed = sorted(set(self.algo_kwargs) & _MANAGED)
         if managed:
@@ -182,7 +228,12 @@ class TrainConfig(_Strict):
         """Keyword arguments of the environments (every face takes the same)."""
         e = self.env.model_dump()
         out = {"scenario": self.scenario, **self.scenario_overrides, "mode": e.pop("mode"), "obs_clip": e.pop("obs_clip")}
+        n_layouts = e.pop("attacker_layouts")
         out.update({k: v for k, v in e.items() if v is not None})
+        if n_layouts is not None:
+            from swarm_env.rng import training_layout_seeds
+
+            out["attacker_layouts"] = training_layout_seeds(n_layouts, offset=self.seed)
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -196,6 +247,8 @@ _MANAGED = {"policy", "env", "seed", "verbose", "tensorboard_log", "policy_kwarg
 def algo_class(name: str):
     from stable_baselines3 import PPO, SAC, TD3
 
+    if name == "apg":
+        raise ValueError("algo apg is the project's own trainer (train.apg), not an SB3 class")
     return {"ppo": PPO, "sac": SAC, "td3": TD3}[name]
 
 
@@ -221,18 +274,48 @@ def apply_overrides(data: dict[str, Any], items: list[str] | None) -> dict[str, 
     return out
 
 
-def _format(exc: ValidationError, source: str) -> str:
+def _fields_at(model: Any, loc: tuple) -> list[str]:
+    """The field names of the (nested) pydantic model at ``loc`` inside ``model`` (empty if unknown)."""
+    import typing
+
+    for part in loc:
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            return []
+        cands = [field.annotation, *typing.get_args(field.annotation)]
+        model = next((c for c in cands if isinstance(c, type) and issubclass(c, BaseModel)), None)
+        if model is None:
+            return []
+    return list(getattr(model, "model_fields", {}))
+
+
+def format_validation_error(exc: ValidationError, kind: str, source: str, model: Any = None,
+                            overrides: list[str] | None = None) -> str:
+    """One line per invalid field of a config (``kind``: "training", "comparison", "sweep"): the dotted
+    field, the value and what is allowed; an unknown key with its closest known one (did you mean)
+    and, with ``model`` (the config's pydantic class), the keys allowed there; an error in a key
+    that a ``--set`` gave says so."""
+    import difflib
+
+    given = {item.split("=", 1)[0].strip(): item for item in overrides or [] if "=" in item}
     lines = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"])
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
-            lines.append(f"unknown key {loc!r}")
+            known = _fields_at(model, err["loc"][:-1]) if model is not None else []
+            close = difflib.get_close_matches(str(err["loc"][-1]), known, n=1, cutoff=0.6)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            where = f" (known keys{' of ' + '.'.join(map(str, err['loc'][:-1])) if len(err['loc']) > 1 else ''}: " \
+                    f"{', '.join(known)})" if known else ""
+            line = f"unknown key {loc!r}{hint}{where}"
         elif loc:
-            lines.append(f"{loc} = {err.get('input')!r}: {msg}")
+            line = f"{loc} = {err.get('input')!r}: {msg}"
         else:
-            lines.append(msg)
-    return f"invalid training config ({source}):\n  " + "\n  ".join(lines)
+            line = msg
+        item = next((v for k, v in given.items() if loc == k or loc.startswith(k + ".") or k.startswith(loc + ".")), None)
+        lines.append(f"{line} (from --set {item})" if item else line)
+    return f"invalid {kind} config ({source}):\n  " + "\n  ".join(lines)
 
 
 def config_dir() -> Path:
@@ -272,4 +355,4 @@ def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: 
     try:
         return TrainConfig(**data)
     except ValidationError as exc:
-        raise ConfigError(_format(exc, source)) from None
+        raise ConfigError(format_validation_error(exc, "training", source, TrainConfig, overrides)) from None

@@ -120,16 +120,22 @@ def _save_state(model, path: Path) -> None:
     }))
 
 
-def _load_state(model, path: Path) -> None:
-    """Restore :func:`_save_state`'s file into a freshly built ``model`` (``weights_only``: no code runs)."""
-    from stable_baselines3.common.save_util import recursive_getattr
-
+def read_state_file(path: Path, fmt: str = STATE_FORMAT, what: str = "a training state") -> dict[str, Any]:
+    """A checkpoint's state file (``weights_only``: tensors and plain containers, no code runs)."""
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # truncated, or anything but tensors and plain containers
         raise ValueError(f"{path}: cannot load the checkpoint ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict) or data.get("format") != STATE_FORMAT:
-        raise ValueError(f"{path}: cannot load the checkpoint (not a training state written by `swarm train`)")
+    if not isinstance(data, dict) or data.get("format") != fmt:
+        raise ValueError(f"{path}: cannot load the checkpoint (not {what} written by `swarm train`)")
+    return data
+
+
+def _load_state(model, path: Path) -> None:
+    """Restore :func:`_save_state`'s file into a freshly built ``model`` (``weights_only``: no code runs)."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    data = read_state_file(path)
     if data.get("algo") != _algo_name(model):
         raise ValueError(f"{path}: cannot load the checkpoint (a {data.get('algo')} state, the config says "
                          f"{_algo_name(model)})")
@@ -211,11 +217,17 @@ class _Checkpoint(BaseCallback):
     def save(self) -> None:
         n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
         venv = self.model.get_vec_normalize_env()
-        _save_state(self.model, self.dir / f"ckpt_{n:012d}_state.pt")
-        if venv is not None:
-            _save_norm(venv, self.dir / f"ckpt_{n:012d}_vecnormalize.npz")
+        self.write(n, lambda path: _save_state(self.model, path),
+                   None if venv is None else (lambda path: _save_norm(venv, path)))
+
+    def write(self, n: int, save_state: Any, save_norm: Any = None) -> None:
+        """Checkpoint ``n`` (timesteps, or APG iterations): ``save_state(path)`` writes the state file,
+        ``save_norm(path)`` the normalisation statistics (if any); then the index, then pruning."""
+        save_state(self.dir / f"ckpt_{n:012d}_state.pt")
+        if save_norm is not None:
+            save_norm(self.dir / f"ckpt_{n:012d}_vecnormalize.npz")
         write_json(self.dir / "checkpoint.json", {"timesteps": n, "state": f"ckpt_{n:012d}_state.pt",
-                                                  "vecnormalize": f"ckpt_{n:012d}_vecnormalize.npz" if venv else None,
+                                                  "vecnormalize": f"ckpt_{n:012d}_vecnormalize.npz" if save_norm else None,
                                                   "time": time.time()})
         self.saved_at = n
         files = _checkpoint_files(self.dir)
@@ -239,19 +251,16 @@ class _Checkpoint(BaseCallback):
         return True
 
 
-class _Evaluate(BaseCallback):
-    """Evaluates the current policy with the project's batched Monte Carlo; keeps the best.
+class EvalLog:
+    """A run folder's evaluation history (``eval_history.json``) and best model (``best.json``).
 
     ``resumed_at``: the timestep a resumed run continues from; evaluations after it (and a best
     model found after it) belong to the discarded segment of the killed session and are dropped.
+    Shared by the SB3 callback below and the APG trainer (:mod:`train.apg`).
     """
 
-    def __init__(self, run: Path, cfg: TrainConfig, resumed_at: int | None = None) -> None:
-        super().__init__()
-        self.run, self.cfg = run, cfg
-        self.scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
-        self.freq = cfg.eval.freq
-        self._next = None
+    def __init__(self, run: Path, resumed_at: int | None = None) -> None:
+        self.run = run
         self.history: list[dict[str, Any]] = []
         self.best = -1.0
         hist_file, best_file = run / "eval_history.json", run / "best.json"
@@ -274,6 +283,48 @@ class _Evaluate(BaseCallback):
         else:
             self.best = max((h["hvu_survival"]["mean"] for h in self.history), default=-1.0)
 
+    def record(self, out: dict[str, Any], n: int, final: bool, save_best: Any, log: Any,
+               **extra: Any) -> dict[str, Any]:
+        """Append evaluation ``out`` at ``n``; ``log(tag, value)`` logs its means, ``save_best()``
+        writes the best model's files when it is the best so far. ``extra``: more columns."""
+        out["timesteps"] = n
+        out.update(extra)
+        if final:
+            out["final"] = True
+        self.history.append(out)
+        write_json(self.run / "eval_history.json", self.history)
+        hvu = out["hvu_survival"]["mean"]
+        log("eval/hvu_survival", hvu)
+        log("eval/attackers_destroyed", out["attackers_destroyed"]["mean"])
+        log("eval/defenders_lost", out["defenders_lost"]["mean"])
+        if hvu > self.best:
+            self.best = hvu
+            save_best()
+            write_json(self.run / "best.json", {"timesteps": n, "hvu_survival": hvu})
+        return out
+
+    def final_at(self, n: int) -> dict[str, Any] | None:
+        """The final evaluation already recorded at ``n`` (a kill came after it), or None."""
+        last = self.history[-1] if self.history else None
+        return last if last is not None and last.get("final") and last["timesteps"] == n else None
+
+
+class _Evaluate(BaseCallback):
+    """Evaluates the current policy with the project's batched Monte Carlo; keeps the best (:class:`EvalLog`)."""
+
+    def __init__(self, run: Path, cfg: TrainConfig, resumed_at: int | None = None) -> None:
+        super().__init__()
+        self.run, self.cfg = run, cfg
+        self.scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+        self.freq = cfg.eval.freq
+        self._next = None
+        self.log = EvalLog(run, resumed_at)
+        self._t0 = time.perf_counter()
+
+    @property
+    def best(self) -> float:
+        return self.log.best
+
     def _on_training_start(self) -> None:
         self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
 
@@ -284,37 +335,33 @@ class _Evaluate(BaseCallback):
                                 action_repeat=self.cfg.env.action_repeat,
                                 obs_rms=venv.obs_rms if venv is not None and venv.norm_obs else None,
                                 clip_obs=self.cfg.normalize.clip_obs, residual=self.cfg.policy.residual)
-        e = self.cfg.eval
-        res = evaluate_controller(ctrl, self.scenario, mode=e.mode, runs=e.episodes, seed=e.seed, layout_seed=e.layout_seed)
-        out = summary(res, curves=False)
+        res = evaluate_training(ctrl, self.cfg, self.scenario)
         n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
-        out["timesteps"] = n
-        if final:
-            out["final"] = True
-        self.history.append(out)
-        write_json(self.run / "eval_history.json", self.history)
-        hvu = out["hvu_survival"]["mean"]
-        self.logger.record("eval/hvu_survival", hvu)
-        self.logger.record("eval/attackers_destroyed", out["attackers_destroyed"]["mean"])
-        self.logger.record("eval/defenders_lost", out["defenders_lost"]["mean"])
-        if hvu > self.best:
-            self.best = hvu
-            _save_pair(self.model, venv, self.run, "best_")
-            write_json(self.run / "best.json", {"timesteps": n, "hvu_survival": hvu})
-        return out
+        sc = self.scenario
+        per_step = sc.n_defenders if self.cfg.layout == "shared" else 1  # slots per engagement
+        decision_s = (self.cfg.env.action_repeat or max(1, round(0.5 / sc.dt))) * sc.dt
+        return self.log.record(res, n, final, lambda: _save_pair(self.model, venv, self.run, "best_"),
+                               self.logger.record, train_wall_s=time.perf_counter() - self._t0,
+                               engagement_seconds=n / per_step * decision_s)
 
     def final(self) -> dict[str, Any]:
         """The final evaluation; one already recorded at this timestep (a kill came after it) is reused."""
-        last = self.history[-1] if self.history else None
-        if last is not None and last.get("final") and last["timesteps"] == int(self.model.num_timesteps):
-            return last
-        return self.evaluate(final=True)
+        return self.log.final_at(int(self.model.num_timesteps)) or self.evaluate(final=True)
 
     def _on_step(self) -> bool:
         if self._next is not None and self.num_timesteps >= self._next:
             self.evaluate()
             self._next += self.freq
         return True
+
+
+def evaluate_training(ctrl: Any, cfg: TrainConfig, scenario: Any) -> dict[str, Any]:
+    """The periodic evaluation of a training run (``cfg.eval``), as JSON: the one evaluation path,
+    on the layouts the run trains from (``env.layout_seed``, else ``eval.layout_seed``)."""
+    e = cfg.eval
+    layout = cfg.env.layout_seed if cfg.env.layout_seed is not None else e.layout_seed
+    res = evaluate_controller(ctrl, scenario, mode=e.mode, runs=e.episodes, seed=e.seed, layout_seed=layout)
+    return summary(res, curves=False)
 
 
 def _read_json_list(path: Path) -> list[dict[str, Any]]:
@@ -494,6 +541,10 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list
     if resume and not (run / "config.yaml").exists():
         raise FileNotFoundError(f"--resume {run}: not a training run folder (no config.yaml)")
     with lock_run_dir(run, "training run", ".train.lock"):
+        if cfg.algo == "apg":  # the project's own trainer, same run folder (train.apg)
+            from .apg import train_apg
+
+            return train_apg(cfg, run, resume, argv, progress)
         return _train(cfg, run, resume, argv, progress)
 
 
@@ -509,7 +560,12 @@ def _purge_tensorboard(tb: Path, step: int) -> None:
         SummaryWriter(log_dir=str(tb / f"run_{latest}"), purge_step=step).close()
 
 
-def _train(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
+def open_run(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, total: int, unit: str = "timesteps",
+             key: str = "total_timesteps") -> tuple[dict[str, Any] | None, int | None, dict[str, Any] | None]:
+    """Start or reopen a run folder: ``(checkpoint, resumed_at, finished results or None)``.
+
+    ``total``: the run's length in checkpoint units (``unit``, set by the config field ``key``).
+    """
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     ckpt = latest_checkpoint(run) if resume else None
@@ -521,13 +577,20 @@ def _train(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, pr
         stale = clean_stale_tmp(run)
         if stale:
             print(f"removed {len(stale)} temporary file(s) of a write the last session did not finish")
-    if ckpt is not None and ckpt["timesteps"] >= cfg.total_timesteps:
+    resumed_at = (ckpt["timesteps"] if ckpt else 0) if resume else None
+    if ckpt is not None and ckpt["timesteps"] >= total:
         done = _read_json_dict(run / "results.json")
         if done is not None and done.get("timesteps") == ckpt["timesteps"]:
-            print(f"{run} is finished ({ckpt['timesteps']} of {cfg.total_timesteps} timesteps): nothing to do "
-                  f"(to train on: --resume {run} --set total_timesteps=N)")
-            return done
-    resumed_at = (ckpt["timesteps"] if ckpt else 0) if resume else None
+            print(f"{run} is finished ({ckpt['timesteps']} of {total} {unit}): nothing to do "
+                  f"(to train on: --resume {run} --set {key}=N)")
+            return ckpt, resumed_at, done
+    return ckpt, resumed_at, None
+
+
+def _train(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
+    ckpt, resumed_at, done = open_run(cfg, run, resume, argv, cfg.total_timesteps)
+    if done is not None:
+        return done
     tb = str(run / "tb")
     venv = None
     try:

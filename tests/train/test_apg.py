@@ -1,0 +1,120 @@
+"""`swarm train` with algo: apg: run folder, learning, kill -9 and resume, the config schema."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from agents import resolve_controller
+from agents.apg import APGController, load_apg_policy
+from swarm_env import Simulator, load_scenario
+from train.apg import APGBatches, apg_loss
+from train.config import ConfigError, TrainConfig, load_train_config
+from train.evaluation import evaluate_controller
+from train.training import train
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = dict(name="apg_tiny", scenario="small_20v5", scenario_overrides=dict(t_final=8.0, attacker_distance=12.0),
+            algo="apg", apg=dict(iterations=6, layouts=3, layout_pool=4, lr=3e-3, window=40),
+            policy=dict(net_arch=[16]), eval=dict(freq=3, episodes=16, mode="P0"), checkpoint=dict(freq=2, keep=2),
+            torch_threads=1)
+
+
+def _state(path: Path) -> dict:
+    return torch.load(path, weights_only=True)["state_dict"]
+
+
+def test_apg_run_folder_learns_and_is_a_controller(tmp_path) -> None:
+    cfg = TrainConfig(**TINY)
+    res = train(cfg, tmp_path / "run", progress=False)
+    run = tmp_path / "run"
+    for f in ("config.yaml", "command.txt", "versions.json", "policy.pt", "best_policy.pt", "best.json",
+              "eval_history.json", "results.json", "checkpoints/checkpoint.json"):
+        assert (run / f).exists(), f
+    assert list((run / "tb" / "run_1").glob("events.out.tfevents.*"))
+    hist = json.loads((run / "eval_history.json").read_text())
+    assert [h["timesteps"] for h in hist] == [3, 6] and hist[-1]["final"]
+    assert hist[-1]["engagement_seconds"] == 6 * 3 * 8.0 and hist[-1]["train_wall_s"] > 0
+    assert res["iterations"] == 6 and res["final_eval"]["runs"] == 16
+    # the trained policy lowers J on its training batch (from the zero policy's)
+    sc = load_scenario("small_20v5", mode="P2", t_final=8.0, attacker_distance=12.0)
+    batches = APGBatches(cfg, sc)
+    sim = Simulator(sc, 3, seed=0)
+
+    def j(ctrl) -> float:
+        sim.reset(attacker_pos=batches.attackers(0), defender_pos=batches.defenders)
+        ctrl.reset(sim)
+        with torch.no_grad():
+            return float(apg_loss(sim, ctrl, None, 1.0, 0.0)[0].mean())
+
+    trained = APGController.from_config(cfg, load_apg_policy(run / "policy.pt", cfg))
+    assert j(trained) < j(APGController.from_config(cfg)) - 0.1
+    # the folder is a controller spec, evaluated like any other
+    ctrl = resolve_controller(str(run))
+    assert isinstance(ctrl, APGController)
+    out = evaluate_controller(ctrl, sc, mode="P0", runs=8, seed=1)
+    assert 0.0 <= out["hvu_survival"]["mean"] <= 1.0
+    # a finished run is not trained again
+    again = train(cfg, run, resume=True, progress=False)
+    assert again == res
+
+
+def test_apg_batches_come_from_training_layouts_and_cycle() -> None:
+    from swarm_env.rng import is_heldout_layout
+
+    cfg = TrainConfig(**TINY)
+    b = APGBatches(cfg, load_scenario("small_20v5", t_final=8.0, attacker_distance=12.0))
+    seeds = [b.seeds(i) for i in range(4)]
+    assert all(s[0] == 0 for s in seeds)  # the nominal layout first
+    assert seeds[0][1:] == b.pool[:2] and seeds[1][1:] == b.pool[2:4] and seeds[2][1:] == b.pool[:2]
+    assert not any(is_heldout_layout(x) for s in seeds for x in s[1:])
+
+
+def test_apg_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path) -> None:
+    cfg_file = tmp_path / "tiny.yaml"
+    import yaml
+
+    cfg_file.write_text(yaml.safe_dump(TINY))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "train", "train", "--config", str(cfg_file), "--no-progress"]
+    subprocess.run([*cmd, "--out", str(tmp_path / "full")], check=True, cwd=ROOT, env=env, capture_output=True)
+    run = tmp_path / "killed"
+    proc = subprocess.Popen([*cmd, "--out", str(run)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    index = run / "checkpoints" / "checkpoint.json"
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        if index.exists() and json.loads(index.read_text())["timesteps"] >= 2:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (run / "results.json").exists(), "the run finished before the kill"
+    subprocess.run([sys.executable, "-m", "train", "train", "--resume", str(run), "--no-progress"], check=True,
+                   cwd=ROOT, env=env, capture_output=True)
+    a, b = _state(tmp_path / "full" / "policy.pt"), _state(run / "policy.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ha = json.loads((tmp_path / "full" / "eval_history.json").read_text())
+    hb = json.loads((run / "eval_history.json").read_text())
+    assert [h["hvu_survival"] for h in ha] == [h["hvu_survival"] for h in hb]
+
+
+def test_apg_config_schema() -> None:
+    cfg = load_train_config(ROOT / "configs" / "train" / "apg_small.yaml")
+    assert cfg.algo == "apg" and cfg.apg.layouts >= 2
+    with pytest.raises(ConfigError, match="algo_kwargs"):
+        load_train_config({**TINY, "algo_kwargs": {"gamma": 0.9}})
+    with pytest.raises(ConfigError, match=r"apg\.window"):
+        load_train_config({**TINY, "apg": {"window": 0}})
+    with pytest.raises(ConfigError, match=r"unknown key 'apg\.batch'"):
+        load_train_config({**TINY, "apg": {"batch": 3}})
+    with pytest.raises(ConfigError, match=r"attacker_layouts needs env\.layout_seed"):
+        load_train_config({**TINY, "env": {"attacker_layouts": 3}})

@@ -1,0 +1,232 @@
+"""Analytic policy gradients: ``swarm train`` with ``algo: apg`` (config section ``apg:``).
+
+A :class:`agents.apg.FeedbackPolicy` shared by the defenders is trained by backpropagation
+through the differentiable simulator. Each iteration:
+
+1. a batch of ``apg.layouts`` engagements starts from the defenders of ``env.layout_seed``
+   (default 0) facing attacker layouts: the nominal one (``include_nominal``) and the next ones
+   of a pool of ``apg.layout_pool`` training layouts (:func:`swarm_env.rng.training_layout_seeds`,
+   never the held-out seeds), cycled through in order;
+2. :class:`agents.apg.APGController` drives them from t = 0 to t_f in ``apg.mode`` (P2 by default)
+   with ``Simulator.rollout(controller, log_hazard=True)``: a decision every ``action_repeat``
+   physics steps, as in the environments (a residual base, a plan tracker, acts every step);
+3. the loss is the optimiser's J, the mean over the batch of
+   ``log H_0(t_f) - w_att log D(t_f) + w_def * defenders lost``
+   (:func:`agents.optimizer.log_hazard_terms` / :func:`~agents.optimizer.log_hazard_objective`:
+   one objective for plans and policies), computed in exact log space;
+4. one Adam step, the gradient's global norm clipped to ``apg.grad_clip``, the learning rate on a
+   cosine from ``apg.lr`` to ``apg.lr_final``.
+
+Truncated windows (``apg.window = h``): the engagement is rolled out h physics steps at a time and
+the state (and the held action) detached between windows, so no gradient runs across a window
+boundary (the remedy of SHAC, Xu et al. 2022, for the exploding and noisy gradients of long
+differentiable rollouts). The loss is still the whole engagement's J: its log-space pieces
+(hazards, defenders lost) are summed over the windows, so each window's gradient is the true one
+minus the paths through earlier windows' states. No critic is learned: the windows cover the whole
+horizon, and the loss is evaluated at t_f.
+
+The run folder is ``swarm train``'s (:mod:`train.training`): ``config.yaml``, ``command.txt``,
+``versions.json``, a tqdm bar, TensorBoard in ``tb/run_1`` (``train/J``, ``train/log10_hazard``,
+``train/grad_norm``, ``eval/*``), checkpoints every ``checkpoint.freq`` iterations (``ckpt_*_state.pt``:
+policy and Adam state dicts and counters, read with ``weights_only=True``; ``checkpoint.json``),
+``--resume`` after a kill (the iteration count, the optimiser, the layout sequence and the
+TensorBoard run continue; a resumed run equals an uninterrupted one), the periodic P0 evaluation
+through :func:`train.evaluation.evaluate_controller` with the best policy kept
+(``best_policy.pt``, ``best.json``), ``eval_history.json`` with wall time and simulated
+engagement-seconds, ``results.json``. The folder is a controller spec (:mod:`agents`).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from agents.apg import APGController, save_apg_policy
+from agents.optimizer import log_hazard_objective, log_hazard_terms
+from swarm_env import Scenario, Simulator, initial_layout, load_scenario
+from swarm_env.physics import LOG_ZERO
+from swarm_env.rng import training_layout_seeds
+
+from .config import TrainConfig
+from .runs import atomic_write_bytes, write_json
+from .training import (
+    EvalLog,
+    _Checkpoint,
+    _purge_tensorboard,
+    _torch_bytes,
+    evaluate_training,
+    open_run,
+    read_state_file,
+)
+
+__all__ = ["APGBatches", "apg_loss", "train_apg"]
+
+STATE_FORMAT = "swarm-engage apg training state v1"
+
+
+class APGBatches:
+    """The attacker layouts of each iteration (a pure function of the iteration: resumable)."""
+
+    def __init__(self, cfg: TrainConfig, scenario: Scenario, dtype: torch.dtype = torch.float32) -> None:
+        a = cfg.apg
+        self.layout_seed = cfg.env.layout_seed if cfg.env.layout_seed is not None else 0
+        self.pool = training_layout_seeds(a.layout_pool, offset=cfg.seed)
+        self.nominal = a.include_nominal
+        self.size = a.layouts
+        self.defenders = initial_layout(scenario, self.layout_seed, dtype=dtype)[1]
+        self._att = {s: initial_layout(scenario, s, dtype=dtype)[0] for s in [self.layout_seed, *self.pool]}
+
+    def seeds(self, iteration: int) -> list[int]:
+        k = self.size - 1 if self.nominal else self.size
+        start = iteration * k
+        drawn = [self.pool[(start + j) % len(self.pool)] for j in range(k)]
+        return [self.layout_seed, *drawn] if self.nominal else drawn
+
+    def attackers(self, iteration: int) -> torch.Tensor:
+        return torch.stack([self._att[s] for s in self.seeds(iteration)])
+
+
+def apg_loss(sim: Simulator, ctrl: APGController, window: int | None, w_attackers: float,
+             w_defenders: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Roll ``ctrl`` from the simulator's state (at t = 0, Q = 1) to t_f; (B,) J and its terms.
+
+    With ``window`` the state and the held action are detached every ``window`` physics steps;
+    the hazards of the windows are combined in log space and the defenders' losses summed.
+    """
+    st = sim.state
+    remaining = int(sim.n_steps - int(st.step.max()))
+    log_h0, log_att = [], []
+    lost = torch.zeros_like(st.hvu_q)
+    while remaining > 0:
+        n = remaining if window is None else min(window, remaining)
+        q_start = sim.state.defender_q
+        r = sim.rollout(ctrl, n_steps=n, log_hazard=True)
+        log_h0.append(r.hvu_log_hazard[-1])
+        log_att.append(r.attacker_log_hazard)
+        lost = lost + (q_start - r.defender_q[-1]).sum(-1)
+        remaining -= n
+        if remaining > 0:
+            sim.set_state(sim.state.detach())
+            ctrl.detach()
+    log_q_att0 = torch.where(st.attacker_q > 0, st.attacker_q.clamp(min=1e-30).log(), LOG_ZERO)
+    terms = log_hazard_terms(torch.logsumexp(torch.stack(log_h0), 0), torch.logsumexp(torch.stack(log_att), 0),
+                             log_q_att0, lost)
+    return log_hazard_objective(terms, w_attackers, w_defenders), terms
+
+
+def _lr(cfg: TrainConfig, it: int) -> float:
+    a = cfg.apg
+    lo = a.lr if a.lr_final is None else a.lr_final
+    return lo + 0.5 * (a.lr - lo) * (1.0 + math.cos(math.pi * it / max(1, a.iterations)))
+
+
+def _load_state(path: Path, ctrl: APGController, opt: torch.optim.Optimizer) -> dict[str, Any]:
+    data = read_state_file(path, STATE_FORMAT, "an apg training state")
+    try:
+        ctrl.policy.load_state_dict(data["policy"])
+        opt.load_state_dict(data["optimizer"])
+    except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot load the checkpoint (it does not match config.yaml: "
+                         f"{str(exc).splitlines()[0]})") from None
+    return data
+
+
+def train_apg(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
+    """Train per ``cfg`` (``algo: apg``) into the (locked) run folder ``run``; see the module docstring."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm.auto import tqdm
+
+    a = cfg.apg
+    ckpt, resumed_at, done = open_run(cfg, run, resume, argv, a.iterations, "iterations", "apg.iterations")
+    if done is not None:
+        return done
+    scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+    sc_train = scenario.replace(mode=a.mode)
+    batches = APGBatches(cfg, sc_train)
+    ctrl = APGController.from_config(cfg)
+    opt = torch.optim.Adam(ctrl.policy.parameters(), lr=a.lr)
+    start, elapsed0, eng_s = 0, 0.0, 0.0
+    if ckpt is not None:
+        data = _load_state(run / "checkpoints" / ckpt["state"], ctrl, opt)
+        start, elapsed0, eng_s = int(data["iteration"]), float(data["elapsed"]), float(data["engagement_seconds"])
+        print(f"resuming {run} from {ckpt['state']} at iteration {start}")
+    evals = EvalLog(run, resumed_at)
+    checkpointer = _Checkpoint(run, cfg.checkpoint.freq, cfg.checkpoint.keep, cfg,
+                               saved_at=ckpt["timesteps"] if ckpt else None)
+    if resume:
+        checkpointer.discard_after(start)
+        _purge_tensorboard(run / "tb", start + 1)
+    writer = SummaryWriter(log_dir=str(run / "tb" / "run_1"))
+    t0 = time.perf_counter()
+
+    def elapsed() -> float:
+        return elapsed0 + time.perf_counter() - t0
+
+    def save_checkpoint(it: int) -> None:
+        state = {"format": STATE_FORMAT, "iteration": it, "policy": save_apg_policy(ctrl.policy)["state_dict"],
+                 "optimizer": opt.state_dict(), "elapsed": elapsed(), "engagement_seconds": eng_s}
+        checkpointer.write(it, lambda path: atomic_write_bytes(path, _torch_bytes(state)))
+
+    def evaluate(it: int, final: bool = False) -> dict[str, Any]:
+        ctrl.policy.eval()
+        out = evaluate_training(ctrl, cfg, scenario)
+        ctrl.policy.train()
+        return evals.record(out, it, final, lambda: atomic_write_bytes(run / "best_policy.pt",
+                                                                      _torch_bytes(save_apg_policy(ctrl.policy))),
+                            lambda tag, v: writer.add_scalar(tag, v, it), train_wall_s=elapsed(), engagement_seconds=eng_s)
+
+    sim = Simulator(sc_train, batch_size=a.layouts, seed=cfg.seed)
+    bar = tqdm(total=a.iterations, initial=start, desc="train apg", unit="it", disable=not progress, dynamic_ncols=True)
+    try:
+        for it in range(start, a.iterations):
+            for g in opt.param_groups:
+                g["lr"] = _lr(cfg, it)
+            sim.reset(attacker_pos=batches.attackers(it), defender_pos=batches.defenders)
+            ctrl.reset(sim)
+            j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders)
+            loss = j.mean()
+            opt.zero_grad()
+            loss.backward()
+            if not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in ctrl.policy.parameters()):
+                raise FloatingPointError(f"iteration {it}: non-finite gradient (lower apg.lr or set apg.window)")
+            gnorm = float(torch.nn.utils.clip_grad_norm_(ctrl.policy.parameters(), a.grad_clip))
+            opt.step()
+            eng_s += a.layouts * sc_train.t_final
+            n = it + 1
+            with torch.no_grad():
+                lh = terms["log_h0"].detach().double()
+                one_minus_q0 = float(-torch.expm1(-lh.exp()).mean())
+                scalars = {"train/J": float(loss), "train/log10_hazard": float(lh.mean()) / math.log(10.0),
+                           "train/one_minus_q0": one_minus_q0, "train/attackers_destroyed": float(terms["log_d"].exp().mean()),
+                           "train/grad_norm": gnorm, "train/lr": opt.param_groups[0]["lr"],
+                           "train/engagement_seconds": eng_s}
+            for tag, v in scalars.items():
+                writer.add_scalar(tag, v, n)
+            bar.set_postfix(J=f"{scalars['train/J']:.4g}", one_minus_q0=f"{one_minus_q0:.3g}")
+            bar.update(1)
+            if cfg.eval.freq and n % cfg.eval.freq == 0 and n < a.iterations:
+                evaluate(n)
+            if cfg.checkpoint.freq and n % cfg.checkpoint.freq == 0:
+                save_checkpoint(n)
+        bar.close()
+        n = a.iterations
+        if checkpointer.saved_at != n:
+            save_checkpoint(n)
+        atomic_write_bytes(run / "policy.pt", _torch_bytes(save_apg_policy(ctrl.policy)))
+        final = evals.final_at(n) or evaluate(n, final=True)
+        if not (run / "best_policy.pt").exists():
+            shutil.copy(run / "policy.pt", run / "best_policy.pt")
+        result = {"name": cfg.name, "algo": "apg", "layout": cfg.layout, "scenario": cfg.scenario, "timesteps": n,
+                  "iterations": n, "engagement_seconds": eng_s, "wall_s": elapsed(),
+                  "wall_s_this_session": time.perf_counter() - t0, "final_eval": final,
+                  "best_eval_hvu_survival": evals.best, "resumed_from": ckpt["timesteps"] if ckpt else None}
+        write_json(run / "results.json", result)
+    finally:
+        bar.close()
+        writer.close()
+    return result
