@@ -38,16 +38,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--layout-seed", type=int, default=0)
     p.add_argument("--replan-every", type=float, nargs="+", default=[5.0])
     p.add_argument("--iters", type=int, nargs="+", default=[3])
+    p.add_argument("--window", type=float, nargs="+", default=[20.0],
+                   help="prediction windows in seconds (0: to t_final)")
     p.add_argument("--lr", type=float, default=0.3)
+    p.add_argument("--no-baselines", action="store_true", help="skip the open-loop and tracking rows")
     p.add_argument("--mode", default="P2", choices=["P1", "P2", "P3"], help="the model re-planned in")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", help="write the rows as JSON here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     sc = load_scenario(args.scenario)
-    specs = [("open loop", args.plan), ("plan tracking", f"plan:{args.plan}")]
-    specs += [(f"MPC every {r:g} s, {i} iters", f"mpc:{args.plan}?replan_every={r}&iters={i}&lr={args.lr}&mode={args.mode}")
-              for r in args.replan_every for i in args.iters]
+    specs = [] if args.no_baselines else [("open loop", args.plan), ("plan tracking", f"plan:{args.plan}")]
+    for w in args.window:
+        win = "null" if w <= 0 else w
+        wl = "to t_f" if w <= 0 else f"{w:g} s"
+        specs += [(f"MPC every {r:g} s, {i} iters, window {wl}",
+                   f"mpc:{args.plan}?replan_every={r}&iters={i}&lr={args.lr}&mode={args.mode}&window={win}")
+                  for r in args.replan_every for i in args.iters]
     rows = []
     print("| controller | HVU survival (95 % CI) | attackers destroyed | wall (s) | re-plans | re-plan s / engagement |")
     print("|---|---|---|---|---|---|")

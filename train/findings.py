@@ -1,0 +1,108 @@
+"""The plan-strength sweep of finding (b): how each model's verdict moves as a plan weakens.
+
+A plan's strength is varied by blending its control points with the stationary plan's,
+C(a) = C_stat + a (C_opt - C_stat), a in [0, 1] (a = 1: the optimised plan, a = 0: the
+defenders stay put; C_0 is the same in both, so every blend starts where the defenders are, and
+the acceleration control points are blended too, so every blend satisfies the bound). Each blend
+is fed to all four models on the same layout: P0 with its Wilson interval over ``runs``
+realisations, P1, P2 and P3 deterministically (in ``dtype``, float64 by default). Besides HVU
+survival at t_f, each row gives the time at which the HVU is lost: the first time P0's fraction
+alive, or the model's Q_0, falls below one half (None when it never does).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from swarm_env import Scenario
+
+__all__ = ["plan_strength_markdown", "plan_strength_sweep", "plot_plan_strength"]
+
+MODES = ("P0", "P1", "P2", "P3")
+# overlapping curves stay distinguishable: colour, line style and marker per model
+_STYLES = {"P0": dict(color="k", lw=2.0, marker="o", ms=4), "P1": dict(color="tab:red", ls="--", marker="s", ms=4),
+           "P2": dict(color="tab:blue", ls="-.", marker="^", ms=4), "P3": dict(color="tab:green", ls=":", marker="D", ms=4)}
+
+
+def _half_time(t: np.ndarray, q: np.ndarray) -> float | None:
+    below = np.flatnonzero(np.asarray(q) < 0.5)
+    return float(t[below[0]]) if below.size else None
+
+
+def plan_strength_sweep(trajectory, scenario: Scenario, alphas: list[float], runs: int = 200, seed: int = 0,
+                        layout_seed: int = 0, dtype: torch.dtype = torch.float64) -> list[dict[str, Any]]:
+    """One row per blend a: HVU survival at t_f and the half-survival time in P0, P1, P2 and P3."""
+    from agents.bernstein import BernsteinTrajectory
+    from agents.trajectory import TrajectoryController
+
+    from .evaluation import evaluate_controller
+
+    c = trajectory.control_points.double()
+    stat = c[:, :1].expand_as(c)
+    rows = []
+    for a in alphas:
+        blend = BernsteinTrajectory(stat + float(a) * (c - stat), trajectory.t_final, dict(trajectory.meta, blend=a))
+        row: dict[str, Any] = dict(alpha=float(a), max_abs_accel_control_point=blend.max_abs_accel_cp())
+        for m in MODES:
+            r = evaluate_controller(TrajectoryController(blend), scenario, m, runs if m == "P0" else 1, seed,
+                                    layout_seed, dtype=dtype)
+            cur = r["curves"]
+            row[m] = dict(hvu_survival=r["hvu_survival"], half_time=_half_time(cur.t, cur.hvu),
+                          attackers_destroyed=r["attackers_destroyed"]["mean"])
+        rows.append(row)
+    return rows
+
+
+def plan_strength_markdown(rows: list[dict[str, Any]], runs: int) -> str:
+    head = ("| a | P0 HVU survival (95 % CI) | P1 | P2 | P3 | HVU lost at (s): P0 / P1 / P2 / P3 |\n"
+            "|---|---|---|---|---|---|\n")
+
+    def ht(v: float | None) -> str:
+        return "-" if v is None else f"{v:.1f}"
+
+    body = ""
+    for r in rows:
+        h = r["P0"]["hvu_survival"]
+        body += (f"| {r['alpha']:.2f} | {h['mean']:.3f} [{h['lo']:.3f}, {h['hi']:.3f}] | "
+                 + " | ".join(f"{r[m]['hvu_survival']['mean']:.3f}" for m in ("P1", "P2", "P3"))
+                 + " | " + " / ".join(ht(r[m]["half_time"]) for m in MODES) + " |\n")
+    return (f"HVU survival at t_f of the blends C_stat + a (C_opt - C_stat) in each model (P0: {runs} runs, the "
+            "same draws for every a; P1-P3 in float64). 'HVU lost at' is the first time the P0 fraction alive or "
+            "the model's Q_0 falls below 0.5 ('-': never).\n\n" + head + body)
+
+
+def plot_plan_strength(rows: list[dict[str, Any]], path: str | Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a = np.array([r["alpha"] for r in rows])
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11.5, 4.2))
+    for m in MODES:
+        st = _STYLES[m]
+        y = np.array([r[m]["hvu_survival"]["mean"] for r in rows])
+        if m == "P0":
+            lo = np.array([r[m]["hvu_survival"]["lo"] for r in rows])
+            hi = np.array([r[m]["hvu_survival"]["hi"] for r in rows])
+            ax.fill_between(a, lo, hi, color=st.get("color", "k"), alpha=0.2, label="P0 95 % interval")
+        ax.plot(a, y, label=m, **st)
+        ht = [r[m]["half_time"] for r in rows]
+        bx.plot(a, [np.nan if v is None else v for v in ht], label=m, **st)
+    ax.set_xlabel("plan strength a  (C = C_stat + a (C_opt - C_stat))")
+    ax.set_ylabel("HVU survival at t_f")
+    ax.set_ylim(-0.03, 1.03)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    bx.set_xlabel("plan strength a")
+    bx.set_ylabel("time the HVU is lost (s): survival < 0.5")
+    bx.grid(alpha=0.3)
+    bx.legend(loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
