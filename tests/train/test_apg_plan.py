@@ -45,7 +45,7 @@ def test_residual_on_a_plan_trains_from_the_plans_layout(tmp_path) -> None:
                                sc.t_final)
     plan.save(tmp_path / "trajectory.npz")
     spec = f"plan:{tmp_path}"
-    with pytest.raises(ValueError, match="start .* away from the plan"):  # without the layout option
+    with pytest.raises(ValueError, match=r"start .* away from the plan"):  # without the layout option
         ResidualVecEnv(make_vec_env(n_envs=2, seed=0, mode="P2", **SHORT), spec).reset()
     env = ResidualVecEnv(make_vec_env(n_envs=2, seed=0, mode="P2", layout_seed=0, **SHORT), spec)
     env.reset()
