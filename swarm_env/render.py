@@ -1,9 +1,12 @@
 """Rendering: RGB frames of an engagement, a human window, and animation files.
 
 Frames are drawn with PIL (no matplotlib figure per frame). Two panels, both centred on the
-fight: a top view (x-y) and a side view (x-z). Attackers are red and defenders cyan, both fading
-to black as their Q falls (destroyed or dropped agents are black); the HVU is a gold star with a
-ring that darkens with Q_0. A header gives the time, the mode and the survivors.
+fight: a top view (x-y) and a side view (x-z), each with a scale bar in the scenario's length
+unit. Attackers are red and defenders cyan, both fading to black as their Q falls (destroyed or
+dropped agents are black); the HVU is a gold star with a ring that darkens with Q_0. A header
+gives the time, the mode and the survivors. The view is the scenario's start by default;
+:meth:`Renderer.follow` gives an animation a view per frame that follows the fight (the agents
+still in it), changing smoothly.
 
 Example::
 
@@ -77,17 +80,61 @@ class Renderer:
         except TypeError:  # Pillow < 10.1
             self.font = ImageFont.load_default()
 
-    def _to_px(self, pos: np.ndarray, dims: tuple[int, int], x0: int) -> np.ndarray:
-        """World (K, 3) -> pixel (K, 2) in the panel starting at x0, clamped to its border."""
+    def follow(self, states: Sequence[SimState], index: int = 0, window: int = 9) -> list[tuple[np.ndarray, float]]:
+        """Views ``(centre, half_width)``, one per state, that follow the fight: each frame's box
+        around the HVU and the agents still in it (Q > 0.05), with a margin, smoothed over
+        ``window`` frames so that the camera glides; never smaller than 1.5 defender radii."""
+        boxes = []
+        for st in states:
+            pts = [st.hvu_pos[index].detach().cpu().double().numpy()[None]]
+            for pos, q in ((st.attacker_pos, st.attacker_q), (st.defender_pos, st.defender_q)):
+                keep = q[index].detach().cpu().double().numpy() > 0.05
+                pts.append(pos[index].detach().cpu().double().numpy()[keep])
+            pts = np.concatenate(pts)
+            lo, hi = pts.min(0), pts.max(0)
+            boxes.append(np.concatenate([(lo + hi) / 2, [(hi - lo).max() / 2]]))
+        boxes = np.array(boxes)
+        k = max(1, min(window, len(boxes)))
+        pad = np.pad(boxes, ((k // 2, k - 1 - k // 2), (0, 0)), mode="edge")
+        smooth = np.stack([np.convolve(pad[:, j], np.ones(k) / k, mode="valid") for j in range(4)], 1)
+        floor = 1.5 * self.scenario.defender_radius
+        return [(row[:3], max(1.15 * row[3] + 1.0, floor)) for row in smooth]
+
+    def _to_px(self, pos: np.ndarray, dims: tuple[int, int], x0: int, inside: bool = False):
+        """World (K, 3) -> pixel (K, 2) in the panel starting at x0, clamped to its border; with
+        ``inside`` also the mask of the points that lie in the panel (unclamped)."""
         s = self.panel / (2 * self.half)
         px = x0 + (pos[:, dims[0]] - self.centre[dims[0]] + self.half) * s
         py = _HEADER + (self.half - (pos[:, dims[1]] - self.centre[dims[1]])) * s
-        xy = np.stack([px, py], axis=-1)
+        xy = np.nan_to_num(np.stack([px, py], axis=-1))
         lo = np.array([x0 + 2, _HEADER + 2])
         hi = np.array([x0 + self.panel - 3, _HEADER + self.panel - 3])
-        return np.clip(np.nan_to_num(xy), lo, hi)
+        clamped = np.clip(xy, lo, hi)
+        return (clamped, (clamped == xy).all(-1)) if inside else clamped
 
-    def __call__(self, state: SimState, index: int = 0, title: str | None = None) -> np.ndarray:
+    def _scale_bar(self, draw: ImageDraw.ImageDraw, x0: int) -> None:
+        """A bar of a round length (1, 2 or 5 x 10^k, about a quarter of the panel) at the panel's foot."""
+        world = 0.5 * self.half
+        mag = 10.0 ** np.floor(np.log10(world))
+        length = max(m * mag for m in (1, 2, 5) if m * mag <= world)
+        px = length * self.panel / (2 * self.half)
+        x, y = x0 + 8, _HEADER + self.panel - 10
+        draw.line([(x, y), (x + px, y)], fill=(60, 60, 60), width=2)
+        for xe in (x, x + px):
+            draw.line([(xe, y - 4), (xe, y + 4)], fill=(60, 60, 60), width=1)
+        draw.text((x, y - 18), f"{length:g} (length unit)", fill=(60, 60, 60), font=self.font)
+
+    def __call__(self, state: SimState, index: int = 0, title: str | None = None,
+                 view: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+        """The frame of engagement ``index``; ``view``: ``(centre, half_width)`` for this frame only
+        (e.g. from :meth:`follow`), else the renderer's own."""
+        if view is not None:
+            saved = self.centre, self.half
+            self.centre, self.half = np.asarray(view[0], dtype=np.float64), float(view[1])
+            try:
+                return self(state, index, title)
+            finally:
+                self.centre, self.half = saved
         sc = self.scenario
         ap = state.attacker_pos[index].detach().cpu().double().numpy()
         aq = state.attacker_q[index].detach().cpu().double().numpy()
@@ -109,11 +156,14 @@ class Renderer:
                     for k in range(10)]
             draw.polygon(star, fill=(255, 200, 0), outline=(60, 60, 60))
             # defenders (drawn under attackers), then attackers
-            for xy, col, rad in ((self._to_px(dp, dims, x0), d_col, 4), (self._to_px(ap, dims, x0), a_col, 2)):
-                for (x, y), c in zip(xy, col):
+            for pos, col, rad, q in ((dp, d_col, 4, dq), (ap, a_col, 2, aq)):
+                xy, ok = self._to_px(pos, dims, x0, inside=True)
+                ok |= q > 0.05  # an agent still in the fight stays visible at the border; the dead outside do not
+                for (x, y), c in zip(xy[ok], col[ok]):
                     draw.ellipse([x - rad, y - rad, x + rad, y + rad], fill=tuple(int(v) for v in c))
             r = 10
             draw.ellipse([hx - r, hy - r, hx + r, hy + r], outline=h_col, width=2)
+            self._scale_bar(draw, x0)
         t = float(state.t[index])
         n_a = int(state.attacker_alive[index].sum())
         n_d = int(state.defender_alive[index].sum())
@@ -260,6 +310,10 @@ def write_animation(frames: Sequence[np.ndarray], path: str | os.PathLike[str], 
         elif suffix == ".mp4":
             if not mp4_available():
                 raise RuntimeError("writing .mp4 needs an mp4 writer: pip install imageio-ffmpeg (or av); or write a .gif")
+            h, w = frames[0].shape[:2]  # codecs want multiples of 16: pad with the background, not resize
+            ph, pw = -h % 16, -w % 16
+            if ph or pw:
+                frames = [np.pad(f, ((0, ph), (0, pw), (0, 0)), constant_values=_BACKGROUND[0]) for f in frames]
             if importlib.util.find_spec("imageio_ffmpeg") is not None:
                 iio.imwrite(tmp, np.stack(frames), extension=".mp4", plugin="FFMPEG", fps=fps)
             else:
