@@ -196,7 +196,8 @@ def _plot(rows, vm, ns, batches, fits, path: Path) -> None:
                    if r.get("path") == p and r.get("batch") == b and not r.get("compiled") and "error" not in r]
             if pts:
                 x, y = zip(*pts)
-                label = f"{p}, B={b} (slope {fits[(p, b)]['last']:.2f} from N={ns[-2]}, fit {fits[(p, b)]['fit']:.2f})"
+                fit = fits.get((p, b))  # only with two or more N measured
+                label = f"{p}, B={b}" + (f" (slope {fit['last']:.2f} from N={ns[-2]}, fit {fit['fit']:.2f})" if fit else "")
                 ax.loglog(x, y, styles[p], color=colors.get(b), label=label)
         pts = [(n, v["seconds_per_step"]) for (n, bb), v in vm.items() if bb == b and "error" not in v]
         if pts:

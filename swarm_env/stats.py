@@ -23,7 +23,9 @@ def wilson_interval(successes: float, n: int, z: float = Z95) -> tuple[float, fl
     denom = 1.0 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    lo, hi = centre - half, centre + half
+    # at p = 0 (p = 1) the bound is 0 (1) exactly; rounding leaves e.g. 1.7e-18: clip it
+    return (0.0 if lo < 1e-12 else lo), (1.0 if hi > 1.0 - 1e-12 else hi)
 
 
 def mean_interval(samples: np.ndarray, z: float = Z95) -> tuple[float, float, float]:

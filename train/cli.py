@@ -16,6 +16,8 @@ import sys
 from collections.abc import Sequence
 
 from . import commands
+from .commands._args import HelpFormatter
+from .runs import command_line
 
 
 def _discover() -> dict[str, object]:
@@ -37,7 +39,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
     sub.required = True
     mods = _discover()
     for name, mod in mods.items():
-        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP, formatter_class=HelpFormatter)
         mod.add_arguments(p)
     return parser, mods
 
@@ -73,10 +75,20 @@ def error_message(exc: BaseException) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one subcommand; returns its exit code: 0, 2 for a user error (one line, no traceback),
+    130 after Ctrl-C (one line, plus what the command left behind: ``args.on_interrupt``, a text a
+    command sets once it knows, e.g. ``resume with: swarm train --resume RUN``)."""
     parser, mods = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.on_interrupt = None
     try:
-        return int(mods[args.command].run(args) or 0)
+        with command_line(["swarm", *argv]):  # what every run folder's command.txt records
+            return int(mods[args.command].run(args) or 0)
+    except KeyboardInterrupt:
+        hint = f"; {args.on_interrupt}" if args.on_interrupt else ""
+        print(f"\nswarm {args.command}: interrupted{hint}", file=sys.stderr)
+        return 130
     except Exception as exc:
         msg = error_message(exc)
         if msg is None:

@@ -94,7 +94,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from swarm_env import Scenario, ScenarioError, load_scenario
 
-from .config import ConfigError, read_config
+from .config import ConfigError, format_validation_error, read_config
 from .runs import lock_run_dir, make_run_dir
 
 __all__ = [
@@ -373,16 +373,7 @@ def load_sweep_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: 
     try:
         return SweepConfig(**data)
     except ValidationError as exc:
-        lines = []
-        for e in exc.errors():
-            loc = _loc(e)
-            if e["type"] == "extra_forbidden":
-                lines.append(f"unknown key {loc!r}")
-            elif loc:
-                lines.append(f"{loc} = {e.get('input')!r}: {_msg(e)}")
-            else:
-                lines.append(_msg(e))
-        raise ConfigError(f"invalid sweep config ({source}):\n  " + "\n  ".join(lines)) from None
+        raise ConfigError(format_validation_error(exc, "sweep", source, SweepConfig, overrides)) from None
 
 
 # -- jobs ----------------------------------------------------------------------------------------
@@ -818,14 +809,14 @@ _SHIP_EXCLUDES = (".git", ".venv", "runs", "docs", "**/__pycache__", "*.png", "*
                   ".ruff_cache")
 
 
-def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None], address: str | None = None,
-            workers: int | None = None, max_retries: int = 2, log: Callable[[str], None] = print) -> None:
-    """Ray core tasks, one per job (``num_cpus=1``, ``max_retries``: Ray re-runs a task whose
-    worker died). ``ray.init(address=...)`` joins a running cluster (this checkout is shipped to
-    it as the runtime_env ``working_dir``; the nodes need the dependencies, e.g. the same
-    venv); without an address a local Ray starts with ``workers`` CPUs (default
-    ``os.cpu_count()``) and is shut down at the end. All tasks are submitted at once; Ray
-    runs as many as the cluster has CPUs and ``ray.wait`` hands back each row as it finishes.
+@contextlib.contextmanager
+def ray_session(address: str | None = None, workers: int | None = None):
+    """Ray for the block: joins the cluster at ``address`` (this checkout shipped as the runtime_env
+    ``working_dir``), or starts a local Ray with ``workers`` CPUs and shuts it down afterwards; an
+    already initialised Ray is used as it is.
+
+    Raises:
+        ValueError: Ray is not installed, or no cluster answers at ``address`` (one line, what to do).
     """
     try:
         import ray
@@ -838,7 +829,12 @@ def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None]
         if address:
             # other nodes: ship this checkout's code (the nodes need the dependencies installed)
             kwargs["runtime_env"] = {"working_dir": str(here), "excludes": list(_SHIP_EXCLUDES)}
-            ray.init(address=address, **kwargs)
+            try:
+                ray.init(address=address, **kwargs)
+            except ConnectionError as exc:
+                first = (str(exc).strip().splitlines() or [""])[0]
+                raise ValueError(f"--address {address}: no Ray cluster answers there ({first}); start one (`ray start "
+                                 "--head` on its head node) or leave --address out for a local Ray") from None
         else:
             # a local Ray: workers see the driver's import path (e.g. test modules for python jobs)
             paths = [str(here), *[p for p in sys.path if p and Path(p).is_dir()]]
@@ -847,6 +843,22 @@ def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None]
                      include_dashboard=False, **kwargs)
         started = True
     try:
+        yield ray
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None], address: str | None = None,
+            workers: int | None = None, max_retries: int = 2, log: Callable[[str], None] = print) -> None:
+    """Ray core tasks, one per job (``num_cpus=1``, ``max_retries``: Ray re-runs a task whose
+    worker died). ``ray.init(address=...)`` joins a running cluster (this checkout is shipped to
+    it as the runtime_env ``working_dir``; the nodes need the dependencies, e.g. the same
+    venv); without an address a local Ray starts with ``workers`` CPUs (default
+    ``os.cpu_count()``) and is shut down at the end. All tasks are submitted at once; Ray
+    runs as many as the cluster has CPUs and ``ray.wait`` hands back each row as it finishes.
+    """
+    with ray_session(address, workers) as ray:
         log(f"  ray: {ray.cluster_resources().get('CPU', 0):g} CPUs in the cluster")
         task = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(run_job)
         pending = {task.remote(job): job for job in jobs}
@@ -863,9 +875,6 @@ def run_ray(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None]
                     row = error_row(job, f"WorkerDied: {type(exc).__name__}: {msg} (max_retries={max_retries})",
                                     max_retries + 1)
                 on_row(row)
-    finally:
-        if started:
-            ray.shutdown()
 
 
 # -- the sweep -----------------------------------------------------------------------------------
@@ -908,7 +917,9 @@ def run_sweep(cfg: SweepConfig, out: str | Path, backend: Literal["local", "ray"
     out = Path(out).resolve()
     workers = workers or cfg.execution.workers
     retries = cfg.execution.max_retries if max_retries is None else max_retries
-    with lock_run_dir(out, "sweep", ".sweep.lock"):
+    with lock_run_dir(out, "sweep", ".sweep.lock"), \
+            (ray_session(address, workers) if backend == "ray" and address else contextlib.nullcontext()):
+        # (a cluster is joined first: an --address without one fails before anything is written)
         _check_same_definition(cfg, out)
         table_path = out / "results.csv"
         table = ResultTable(table_path, table_columns(cfg))  # refuses other columns before anything is written
@@ -1020,7 +1031,8 @@ def summary_markdown(cfg: SweepConfig, cells: list[dict[str, Any]]) -> str:
 
 
 def plot_heatmap(cfg: SweepConfig, cells: list[dict[str, Any]], path: str | Path, title: str | None = None) -> Path:
-    """Heatmaps of HVU survival over (x, y), one panel each; cells show mean and ± half-width."""
+    """Heatmaps of HVU survival over (x, y), one panel each; cells show the mean and its 95 % interval
+    [lo, hi] (asymmetric, as in summary.md: Wilson in P0)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1032,7 +1044,7 @@ def plot_heatmap(cfg: SweepConfig, cells: list[dict[str, Any]], path: str | Path
     xs = sorted({c["x"] for c in cells}, key=_key) or [None]
     ys = sorted({c["y"] for c in cells}, key=_key) or [None]
     n = len(panels)
-    fig, axs = plt.subplots(1, n, figsize=(1.2 + 0.95 * len(xs) * n + 0.6 * n, 1.4 + 0.8 * len(ys)), squeeze=False,
+    fig, axs = plt.subplots(1, n, figsize=(1.2 + 1.1 * len(xs) * n + 0.6 * n, 1.4 + 0.8 * len(ys)), squeeze=False,
                             constrained_layout=True)
     cmap = matplotlib.colormaps["viridis"].with_extremes(bad="#d0d0d0")
     im = None
@@ -1045,7 +1057,7 @@ def plot_heatmap(cfg: SweepConfig, cells: list[dict[str, Any]], path: str | Path
             i, j = ys.index(c["y"]), xs.index(c["x"])
             if c["mean"] is not None:
                 grid[i, j] = c["mean"]
-                text[i][j] = f"{c['mean']:.2f}\n±{c['half_width']:.2f}"
+                text[i][j] = f"{c['mean']:.2f}\n[{c['lo']:.2f}, {c['hi']:.2f}]"
             elif c["n_errors"]:
                 text[i][j] = "error"
         im = ax.imshow(np.ma.masked_invalid(grid), origin="lower", cmap=cmap, vmin=0.0, vmax=1.0, aspect="auto")
@@ -1093,7 +1105,7 @@ def write_summary(cfg: SweepConfig, out: str | Path, log: Callable[[str], None] 
     first = jobs[0] if jobs else {}
     sc = cfg.base.scenario if not cfg.variants else ", ".join(dict.fromkeys(s.scenario for s in cfg.job_specs()))
     title = cfg.summary.title or (f"{cfg.name}: {sc}, {first.get('mode', 'P0')} HVU survival over "
-                                  f"{first.get('runs', '?')} runs x {cfg.replicates} replicate(s); ± 95 % half-width")
+                                  f"{first.get('runs', '?')} runs x {cfg.replicates} replicate(s); [95 % interval]")
     plot_heatmap(cfg, cells, out / "summary.png", title=title)
     log("\n" + md)
     return {"cells": cells, "markdown": md}

@@ -17,10 +17,11 @@ def test_simulate_all_modes_writes_json_and_figure(tmp_path, capsys):
     res = json.loads((out / "results.json").read_text())
     assert set(res["results"]) == {"P0", "P1", "P2", "P3"}
     p0 = res["results"]["P0"]
-    lo, hi = p0["hvu_survival_ci95"]
-    assert 0 <= lo <= p0["hvu_survival"] <= hi <= 1
+    h = p0["hvu_survival"]
+    assert 0 <= h["lo"] <= h["mean"] <= h["hi"] <= 1
     assert p0["runs"] == 16 and res["results"]["P1"]["runs"] == 1
-    assert len(res["curves"]["P0"]["t"]) == 101
+    assert res["curves"] == "curves.csv"
+    assert len((out / "curves.csv").read_text().splitlines()) == 1 + 4 * 101  # header, 4 modes x 101 times
     assert (out / "survival.png").stat().st_size > 10_000
     for f in ("config.yaml", "command.txt", "versions.json"):
         assert (out / f).exists()

@@ -18,11 +18,14 @@ def available() -> list[str]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("name", help=f"benchmark name: one of {', '.join(available()) or '(none found)'}")
+    p.add_argument("name", nargs="?", help=f"benchmark name: one of {', '.join(available()) or '(none found)'}")
     p.add_argument("args", nargs=argparse.REMAINDER, help="arguments passed to the benchmark script")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.name is None:
+        raise ValueError(f"name a benchmark: swarm bench NAME [ARGS...], NAME one of {', '.join(available())} "
+                         "(swarm bench NAME --help: its options; the peers' venvs: make bench-venvs)")
     script = BENCH_DIR / f"bench_{args.name}.py"
     if not script.exists():
         raise ValueError(f"unknown benchmark {args.name!r}: choose one of {available()}")

@@ -12,6 +12,8 @@ from pathlib import Path
 
 from agents.policy import SB3_ZIP_NOTE
 
+from ._args import add_set, add_threads
+
 NAME = "compare"
 HELP = "Compare heuristics, Bernstein optimisations and learned policies under the same P0 Monte Carlo."
 
@@ -19,10 +21,9 @@ HELP = "Compare heuristics, Bernstein optimisations and learned policies under t
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="comparison config: a name in configs/experiments/ or a YAML path "
                    f"(learned policies: {SB3_ZIP_NOTE})")
-    p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="override a config key")
+    add_set(p, "config key, dotted for sections")
     p.add_argument("--out", help="output folder (default runs/compare/NAME); reused artefacts are kept")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: on a busy 2-core machine more threads stall)")
+    add_threads(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -30,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..compare import load_compare_config, run_comparison
 
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(args.threads)
     cfg = load_compare_config(args.config, args.overrides)
     out = Path(args.out) if args.out else Path("runs") / "compare" / cfg.name
     run_comparison(cfg, out)

@@ -16,31 +16,23 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
 from agents.optimizer import OBJECTIVES
-from swarm_env import load_scenario
+
+from ._args import add_no_progress, add_set, add_threads, load_scenario_set, parse_set
 
 NAME = "optimize"
 HELP = "optimise open-loop Bernstein defender trajectories (P1/P2/P3, autograd through the simulator)"
 
 
-def parse_overrides(items: list[str] | None) -> dict[str, Any]:
-    """``["t_final=10", "n_attackers=8"]`` -> scenario field overrides (YAML-typed values)."""
-    out: dict[str, Any] = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v)
-    return out
+parse_overrides = parse_set  # ``--set`` items -> scenario field overrides (kept for reproduce)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper_100v25", help="scenario name or YAML path")
     p.add_argument("--mode", default="P2", choices=["P1", "P2", "P3"], help="model optimised")
     p.add_argument("--order", type=int, default=15, help="Bernstein order n")
-    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--out", required=True, help="run folder (holds checkpoint.pt: --resume continues from it)")
     p.add_argument("--layout-seed", type=int, default=0, help="seed of the one initial layout optimised for")
     p.add_argument("--iters", type=int, default=100, help="Adam iterations from the heuristic start")
     p.add_argument("--stationary-iters", type=int, default=10, help="Adam iterations from the stationary start")
@@ -59,36 +51,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "and K - 1 sampled training layouts; default 1)")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="precision (default float32)")
     p.add_argument("--time-limit", type=float, default=None, help="seconds; stop iterating after this")
-    p.add_argument("--checkpoint-every", type=int, default=5)
+    p.add_argument("--checkpoint-every", type=int, default=5, help="iterations between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
-    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="scenario override (repeatable)")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: small tensors; on a shared machine parallel regions wait for descheduled threads)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_set(p, dest="set")
+    add_threads(p)
+    add_no_progress(p)
 
 
 def write_figures(res, out: Path, title: str = "") -> dict[str, str]:
     """trajectories.png, survival.png and objective.png of an :class:`OptimizeResult`."""
     import matplotlib.pyplot as plt
 
-    from swarm_env.plots import plot_survival, plot_trajectories
+    from swarm_env.plots import hvu_loss_text, plot_survival, plot_trajectory_panels
     from swarm_env.stats import survival_curves
 
     obj = res.objective
     h_opt = obj.rollout(res.x)
     h_sta = obj.rollout(obj.stationary_free())
-    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
-    for ax, h, name in ((axes[0], h_sta, "stationary"), (axes[1], h_opt, "optimised")):
-        q0 = float(h.hvu_q[-1, 0])
-        plot_trajectories(h.attacker_pos[:, 0].double().numpy(), h.defender_pos[:, 0].double().numpy(),
-                          h.attacker_q[:, 0].double().numpy(), h.defender_q[:, 0].double().numpy(),
-                          h.final.hvu_pos[0].double().numpy(), ax=ax,
-                          title=f"{name} ({obj.mode}): 1 - Q0(tf) = {1 - q0:.3g}")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(out / "trajectories.png", dpi=110)
-    plt.close(fig)
+    panels = []
+    for h, name in ((h_sta, "stationary"), (h_opt, "optimised")):
+        one_minus = float(-torch.expm1(h.hvu_log_q[-1, 0].double()))
+        panels.append((f"{name} defenders: {hvu_loss_text(one_minus)} ({obj.mode})", dict(
+            attacker_pos=h.attacker_pos[:, 0].double().numpy(), defender_pos=h.defender_pos[:, 0].double().numpy(),
+            attacker_q=h.attacker_q[:, 0].double().numpy(), defender_q=h.defender_q[:, 0].double().numpy(),
+            hvu_pos=h.final.hvu_pos[0].double().numpy())))
+    plot_trajectory_panels(panels, out / "trajectories.png", title=title)
     plot_survival({f"stationary ({obj.mode})": survival_curves(h_sta), f"optimised ({obj.mode})": survival_curves(h_opt)},
                   out / "survival.png", title=title or f"{obj.scenario.name}: survival in {obj.mode}")
     from matplotlib.ticker import MaxNLocator
@@ -136,8 +123,7 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    overrides = parse_overrides(args.set)
-    sc = load_scenario(args.scenario, **overrides)  # validate early
+    sc, overrides = load_scenario_set(args.scenario, args.set)  # validate early
     cfg = OptimizeConfig(scenario=args.scenario, mode=args.mode, order=args.order, layout_seed=args.layout_seed,
                          iters=args.iters, stationary_iters=args.stationary_iters,
                          starts=tuple(s.strip() for s in args.starts.split(",") if s.strip()), lr=args.lr,
@@ -147,7 +133,7 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
     out = Path(args.out)
     config = {"optimize": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
               "scenario": sc.to_dict()}
-    make_run_dir(out, config, argv if argv is not None else sys.argv, seed=args.layout_seed)
+    make_run_dir(out, config, argv, seed=args.layout_seed)
     res = optimize_trajectories(cfg, checkpoint=out / "checkpoint.pt", resume=args.resume,
                                 progress=not args.no_progress, log=lambda s: print(s, file=sys.stderr))
     res.trajectory.save(out / "trajectory.npz")

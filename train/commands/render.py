@@ -21,6 +21,13 @@ from typing import Any
 
 import torch
 
+from agents import register_name
+from agents import resolve_controller as agents_resolve
+
+from ._args import add_no_progress, add_threads
+from ._progress import step_bar
+from .simulate import CONTROLLER_HELP
+
 NAME = "render"
 HELP = ("Write an animation (.gif, or .mp4 when an mp4 writer is installed) or an interactive 3-D HTML replay of one "
         "engagement under a controller.")
@@ -48,30 +55,27 @@ class RandomController:
         return (u * self._u_max).to(state.defender_pos.dtype)
 
 
-def resolve_controller(name: str, seed: int = 0, scenario: Any = None) -> Any:
-    """A controller from a spec: ``agents.resolve_controller`` (names, trajectory files, run folders),
-    else the built-ins here (``random``)."""
-    import agents
-    from agents.base import StationaryController
+def _random(scenario: Any) -> RandomController:
+    return RandomController()
 
-    builtin = {"stationary": StationaryController, "random": lambda: RandomController(seed)}
-    resolver = getattr(agents, "resolve_controller", None)
-    if resolver is not None:
-        try:
-            return resolver(name, scenario)
-        except (LookupError, ValueError) as exc:
-            if name not in builtin:
-                raise ValueError(f"unknown controller {name!r}: {exc}") from None
-    if name not in builtin:
-        raise ValueError(f"unknown controller {name!r}: choose one of {sorted(builtin)}")
-    return builtin[name]()
+
+# `random` is a controller name of every command (simulate, evaluate, compare, render ...), not of render only
+register_name("random", _random)
+
+
+def resolve_controller(name: str, seed: int = 0, scenario: Any = None) -> Any:
+    """A controller from a spec (:func:`agents.resolve_controller`: names, trajectory files, run
+    folders); ``random`` draws from ``seed``."""
+    ctrl = agents_resolve(name, scenario)
+    if isinstance(ctrl, RandomController):
+        ctrl.seed = seed
+    return ctrl
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="small_20v5", help="scenario name or YAML path (default small_20v5)")
     parser.add_argument("--mode", default=None, choices=["P0", "P1", "P2", "P3"], help="mode (default the scenario's)")
-    parser.add_argument("--controller", default="stationary",
-                        help="controller: a name (stationary, greedy, screen, random, ...), a trajectory file or a run folder")
+    parser.add_argument("--controller", default="stationary", help=CONTROLLER_HELP)
     parser.add_argument("--seed", type=int, default=0, help="engagement seed (layout and P0 draws)")
     parser.add_argument("--out", default=None, help="output file: .gif, .mp4 (with imageio-ffmpeg / av) or .html "
                         "(default episode.<format>)")
@@ -83,6 +87,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--t-final", type=float, default=None, help="override the scenario's t_final")
     parser.add_argument("--size", type=int, nargs=2, default=[360, 680], metavar=("H", "W"),
                         help="gif / mp4: frame size in pixels")
+    add_threads(parser)
+    add_no_progress(parser)
 
 
 def output_format(args: argparse.Namespace) -> tuple[str, Path]:
@@ -126,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     if args.trail < 0:
         raise ValueError(f"--trail must be >= 0, got {args.trail}")
     fmt, out = output_format(args)
+    torch.set_num_threads(args.threads)
     overrides: dict[str, Any] = {}
     if args.mode is not None:
         overrides["mode"] = args.mode
@@ -161,11 +168,23 @@ def _write_frames(sim: Any, state: Any, controller: Any, sc: Any, args: argparse
     from swarm_env.render import Renderer, write_animation
 
     renderer = Renderer(sc, size=tuple(args.size))
-    frames = [renderer(state, title=title)]
+    states = [_frame_state(state)]
     open_loop = bool(getattr(controller, "open_loop", False))
-    for k in range(1, sc.n_steps + 1):
-        u = controller(state)
-        state = sim.step(defender_pos=u) if open_loop else sim.step(u)
-        if k % args.frame_every == 0 or k == sc.n_steps:
-            frames.append(renderer(state, title=title))
+    with torch.no_grad(), step_bar(sc.n_steps, f"render {sc.name}", not args.no_progress) as bar:
+        for k in range(1, sc.n_steps + 1):
+            u = controller(state)
+            state = sim.step(defender_pos=u) if open_loop else sim.step(u)
+            bar.update(1)
+            if k % args.frame_every == 0 or k == sc.n_steps:
+                states.append(_frame_state(state))
+    views = renderer.follow(states)  # a view per frame that follows the fight
+    frames = [renderer(st, title=title, view=v) for st, v in zip(states, views)]
     return write_animation(frames, out, fps=args.fps), len(frames)
+
+
+def _frame_state(state: Any) -> Any:
+    """A copy of engagement 0's state as a frame needs it (the simulator reuses its tensors)."""
+    import dataclasses
+
+    return dataclasses.replace(state, **{f.name: v[:1].clone() for f in dataclasses.fields(state)
+                                         if isinstance(v := getattr(state, f.name), torch.Tensor) and v.ndim >= 1})

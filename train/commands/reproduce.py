@@ -6,19 +6,22 @@
     survival of attackers, defenders and the HVU against time per model, and each model's error
     against P0.
 
-``--quick`` runs a smoke-sized version (small_20v5, short horizon, few iterations) for tests.
+``--quick`` is a smoke test of the pipeline (small_20v5 with an 8 s horizon, 2 iterations, 16 runs:
+every stage runs and every file is written, in about a minute); the swarm never reaches the HVU in
+8 s, so its numbers test nothing about the findings and its report gives no verdicts.
 Every number in the report is computed by this command; the verdicts are stated from them.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ._progress import options
 
 NAME = "reproduce"
 HELP = "reproduce the paper's findings (a) optimised vs stationary, (b) P1/P2/P3 against P0; writes docs/"
@@ -26,7 +29,8 @@ HELP = "reproduce the paper's findings (a) optimised vs stationary, (b) P1/P2/P3
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="docs", help="folder for the report and figures (default docs/)")
-    p.add_argument("--quick", action="store_true", help="smoke-sized run (small scenario, few iterations)")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke test of the pipeline (small_20v5, 8 s horizon, 2 iterations): every file written, no verdicts")
     p.add_argument("--runs", type=int, default=200, help="P0 realisations")
     p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
     p.add_argument("--layout-seed", type=int, default=0)
@@ -53,25 +57,16 @@ def _fmt_iv(iv: dict[str, float], digits: int = 3) -> str:
 
 
 def _traj_figure(panels: list[tuple[str, dict[str, np.ndarray]]], path: Path, title: str) -> None:
-    import matplotlib.pyplot as plt
+    from swarm_env.plots import plot_trajectory_panels
 
-    from swarm_env.plots import plot_trajectories
-
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 6))
-    for ax, (name, p) in zip(np.atleast_1d(axes), panels):
-        plot_trajectories(p["attacker_pos"], p["defender_pos"], p["attacker_q"], p["defender_q"], p["hvu_pos"],
-                          ax=ax, title=name)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    plot_trajectory_panels(panels, path, title)
 
 
 def finding_a(args, out: Path, scenario: str, overrides: list[str]) -> dict[str, Any]:
     from agents.base import StationaryController
     from agents.trajectory import TrajectoryController
     from swarm_env import load_scenario
-    from swarm_env.plots import plot_survival
+    from swarm_env.plots import hvu_loss_text, plot_survival
     from train.commands.optimize import parse_overrides, run_optimisation
     from train.evaluation import evaluate_controller, summary
 
@@ -84,7 +79,7 @@ def finding_a(args, out: Path, scenario: str, overrides: list[str]) -> dict[str,
         det = {m: evaluate_controller(ctrl, sc, m, 1, args.seed, args.layout_seed, record_positions=(m == args.mode_a))
                for m in ("P1", "P2", "P3")}
         evals[name + "_det"] = det
-    _traj_figure([(f"{n}: {args.mode_a}, 1 - Q0(tf) = {evals[n + '_det'][args.mode_a]['hvu_one_minus_q0']:.3g}",
+    _traj_figure([(f"{n}: {hvu_loss_text(evals[n + '_det'][args.mode_a]['hvu_one_minus_q0'])} ({args.mode_a})",
                    evals[n + "_det"][args.mode_a]["positions"]) for n in ("stationary", "optimised")],
                  out / "a_trajectories.png", f"{sc.name}: stationary (left) and optimised (right) defenders "
                  f"({args.mode_a} rollout)")
@@ -164,6 +159,9 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
     verdict = ("**Reproduced**: the optimised defenders' P0 HVU survival interval lies entirely above the stationary "
                f"one (margin {a['margin']:.3f})." if a["separated"] else
                f"**Not reproduced**: the intervals overlap (margin {a['margin']:.3f}).")
+    if args.quick:
+        verdict = ("**No verdict (smoke run)**: with an 8 s horizon the swarm never reaches the HVU, so these numbers "
+                   "only show that the pipeline runs; `swarm reproduce` without --quick tests the finding.")
     L += ["", verdict, "", "![trajectories](a_trajectories.png)", "", "![P0 survival](a_survival.png)", ""]
     ob = b["optimisation"]
     L += [f"## (b) {b['scenario']}: P2-optimised trajectories in P0, P1, P2 and P3", "",
@@ -211,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
         args.iters, args.stationary_iters = min(args.iters, 2), min(args.stationary_iters, 1)
     else:
         sa, sb, ov = "paper_100v25", "paper_50v50", []
-    make_run_dir(out / "runs", {"reproduce": vars(args)}, sys.argv, seed=args.seed)
+    make_run_dir(out / "runs", {"reproduce": options(args)}, seed=args.seed)
     t0 = time.perf_counter()
     a = finding_a(args, out, sa, ov)
     b = finding_b(args, out, sb, ov)
@@ -220,6 +218,9 @@ def run(args: argparse.Namespace) -> int:
         d["optimisation"] = {k: v for k, v in d["optimisation"].items() if k != "history"}
     write_json(out / "reproduce.json", {"a": a, "b": b, "wall_s": wall})
     atomic_write_text(out / "findings.md", _report(a, b, args, wall))
+    if args.quick:
+        print(f"smoke run finished (pipeline checked; no verdicts from an 8 s horizon) -> {out / 'findings.md'}")
+        return 0
     print(f"(a) separated: {a['separated']} (margin {a['margin']:.3f}); (b) P2/P3 better: {b['p2_p3_track_better']}, "
           f"P1 overestimates: {b['p1_overestimates_hvu']} -> {out / 'findings.md'}")
     return 0

@@ -9,8 +9,9 @@ the same command on the same folder runs only the jobs not yet finished. Writes
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+
+from ._args import add_set, positive_int
 
 NAME = "sweep"
 HELP = "Parameter sweep (grid / list of points x seeds) on a local process pool or a Ray cluster."
@@ -18,11 +19,14 @@ HELP = "Parameter sweep (grid / list of points x seeds) on a local process pool 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="sweep config: a name in configs/experiments/ or a YAML path")
-    p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE", help="override a config key")
+    add_set(p, "config key, dotted for sections")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: a process pool on this machine (default); ray: Ray core tasks")
     p.add_argument("--address", help="Ray cluster address (e.g. auto or ray://HOST:10001); default: a local Ray")
-    p.add_argument("--workers", type=int, help="processes (local) / CPUs of the local Ray (default: os.cpu_count())")
+    p.add_argument("--workers", type=positive_int,
+                   help="processes (local) / CPUs of the local Ray (default: os.cpu_count(); each job runs one torch thread)")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch threads of each job (default: the config's execution.threads_per_job, 1)")
     p.add_argument("--max-retries", type=int, help="re-runs of a job whose worker died (default: the config's, 2)")
     p.add_argument("--summary-only", action="store_true", help="only rewrite the summary from results.csv")
     p.add_argument("--out", help="output folder (default runs/sweep/NAME); finished jobs in it are skipped")
@@ -33,15 +37,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.address and args.backend != "ray":
         raise ValueError("--address is for --backend ray")
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
-    cfg = load_sweep_config(args.config, args.overrides)
+    overrides = [*(args.overrides or []), *([f"execution.threads_per_job={args.threads}"] if args.threads else [])]
+    cfg = load_sweep_config(args.config, overrides)
     out = Path(args.out) if args.out else Path("runs") / "sweep" / cfg.name
     if args.summary_only:
         write_summary(cfg, out)
     else:
         res = run_sweep(cfg, out, backend=args.backend, address=args.address, workers=args.workers,
-                        max_retries=args.max_retries, argv=sys.argv)
+                        max_retries=args.max_retries)
         print(f"{res['total']} jobs: {res['skipped']} skipped (finished before), {res['ok']} ok, "
               f"{res['errors']} errors, {res['wall_s']:.1f} s on {res['backend']}")
     print(f"wrote {out / 'results.csv'}, {out / 'summary.md'} and {out / 'summary.png'}")

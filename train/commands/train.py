@@ -12,17 +12,21 @@ from pathlib import Path
 
 import yaml
 
+from ._args import add_no_progress, add_set, positive_int
+
 NAME = "train"
 HELP = "Train defender policies with Stable-Baselines3 from a YAML config (resumable)."
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="training config: a name in configs/train/ or a YAML path")
-    p.add_argument("--set", dest="overrides", action="append", metavar="KEY=VALUE",
-                   help="override any config key, dotted for sections (e.g. algo_kwargs.learning_rate=1e-4)")
+    add_set(p, "config key, dotted for sections (e.g. algo_kwargs.learning_rate=1e-4)")
     p.add_argument("--out", help="run folder (default runs/{scenario}__{name}__{seed}__{time})")
-    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its newest checkpoint")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its newest checkpoint (its own config; "
+                   "not with --config)")
+    add_no_progress(p)
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch threads (default: the config's torch_threads, else torch's own choice)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,12 +35,16 @@ def run(args: argparse.Namespace) -> int:
     from ..training import train
 
     if args.resume:
+        if args.config:
+            raise ValueError("--config with --resume: a resumed run keeps its own config (RUN/config.yaml); give one "
+                             "of them (change settings of the resumed session with --set)")
         folder = Path(args.resume)
         cfg_file = folder / "config.yaml"
-        if not cfg_file.exists():
-            raise FileNotFoundError(f"--resume {folder}: no config.yaml there (not a training run folder)")
-        raw = yaml.safe_load(cfg_file.read_text())
-        cfg = load_train_config(raw.get("train", raw), args.overrides)
+        raw = yaml.safe_load(cfg_file.read_text()) if cfg_file.is_file() else None
+        if not isinstance(raw, dict) or not isinstance(raw.get("train"), dict):
+            raise ValueError(f"--resume {folder}: not a training run folder (no config.yaml with a 'train' section; "
+                             "`swarm train` writes one)")
+        cfg = load_train_config(raw["train"], args.overrides)
         if args.overrides:
             print("note: --set with --resume changes only this session's settings", file=sys.stderr)
         out = folder
@@ -46,7 +54,11 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_train_config(args.config, args.overrides)
         out = Path(args.out) if args.out else Path("runs") / run_name(cfg.scenario, cfg.name, cfg.seed)
     assert isinstance(cfg, TrainConfig)
-    res = train(cfg, out, resume=bool(args.resume), argv=sys.argv, progress=not args.no_progress)
+    if args.threads is not None:
+        cfg = cfg.model_copy(update={"torch_threads": args.threads})
+    print(f"run folder: {out}", flush=True)
+    args.on_interrupt = f"resume with: swarm train --resume {out}"
+    res = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress)
     ev = res["final_eval"]
     h = ev["hvu_survival"]
     print(f"\n{cfg.name}: {res['timesteps']} timesteps; final {ev['mode']} evaluation over {ev['runs']} runs: "
