@@ -162,7 +162,8 @@ def test_every_help_shows_defaults_and_long_commands_take_threads_and_no_progres
     sub = next(a for a in parser._actions if a.choices and "simulate" in a.choices).choices
     for name, p in sub.items():
         for a in p._actions:
-            if a.option_strings and a.default not in (None, False, "==SUPPRESS==") and a.help:
+            assert a.help or not a.option_strings, (name, a.option_strings)
+            if a.option_strings and a.default is not None and a.default is not False and a.default != "==SUPPRESS==":
                 assert "default" in p._get_formatter()._get_help_string(a), (name, a.option_strings)
     for name in ("simulate", "evaluate", "optimize", "render", "demo", "train"):
         opts = {o for a in sub[name]._actions for o in a.option_strings}

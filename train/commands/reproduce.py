@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ._args import add_no_progress, add_threads
 from ._progress import options
 
 NAME = "reproduce"
@@ -33,14 +34,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="smoke test of the pipeline (small_20v5, 8 s horizon, 2 iterations): every file written, no verdicts")
     p.add_argument("--runs", type=int, default=200, help="P0 realisations")
     p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
-    p.add_argument("--layout-seed", type=int, default=0)
-    p.add_argument("--order", type=int, default=15)
+    p.add_argument("--layout-seed", type=int, default=0, help="seed of the one initial layout of both findings")
+    p.add_argument("--order", type=int, default=15, help="Bernstein order n")
     p.add_argument("--iters", type=int, default=50, help="Adam iterations from the heuristic start")
-    p.add_argument("--stationary-iters", type=int, default=10)
+    p.add_argument("--stationary-iters", type=int, default=10, help="Adam iterations from the stationary start")
     p.add_argument("--mode-a", default="P2", choices=["P1", "P2", "P3"], help="model optimised for finding (a)")
     p.add_argument("--time-limit", type=float, default=540.0, help="seconds per optimisation")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--no-progress", action="store_true")
+    add_threads(p)
+    add_no_progress(p)
 
 
 def _opt_args(args, scenario: str, mode: str, out: Path, overrides: list[str]) -> argparse.Namespace:
