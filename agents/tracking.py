@@ -110,7 +110,7 @@ class PlanTracker:
         """Planned positions and velocities (B, M, 3) at time t."""
         b0, b1 = self._rows(np.array([t]), 0)[0], self._rows(np.array([t]), 1)[0]
         cp = self.control_points
-        return torch.einsum("j,bmjc->bmc", b0, cp), torch.einsum("j,bmjc->bmc", b1, cp)
+        return _combine(b0, cp), _combine(b1, cp)
 
     def __call__(self, state: SimState) -> torch.Tensor:
         cp = self.control_points
@@ -120,8 +120,18 @@ class PlanTracker:
         k = int(steps[0])
         t = np.array([k * self._dt, (k + 1) * self._dt])
         pos_b, vel_b = self._rows(t[:1], 0)[0], self._rows(t, 1)  # (n+1,), (2, n+1)
-        s_star = torch.einsum("j,bmjc->bmc", pos_b, cp)
-        w_star = torch.einsum("tj,bmjc->tbmc", vel_b, cp)
-        a_ff = (w_star[1] - w_star[0]) / self._dt
-        u = a_ff + self.kp * (s_star - state.defender_pos) + self.kd * (w_star[0] - state.defender_vel)
+        s_star = _combine(pos_b, cp)
+        w_now, w_next = _combine(vel_b[0], cp), _combine(vel_b[1], cp)
+        a_ff = (w_next - w_now) / self._dt
+        u = a_ff + self.kp * (s_star - state.defender_pos) + self.kd * (w_now - state.defender_vel)
         return u.clamp(-self._u_max, self._u_max)
+
+
+def _combine(weights: torch.Tensor, cp: torch.Tensor) -> torch.Tensor:
+    """sum_j weights_j cp[b, m, j] as a plain product and sum, (B, M, 3).
+
+    Not einsum: a matrix product may round differently in different rows of a batch, and equal
+    plans must give bit-equal controls (the receding-horizon controller plans identical P0
+    realisations once, which needs their states to stay identical).
+    """
+    return (cp * weights[:, None]).sum(-2)

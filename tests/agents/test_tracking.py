@@ -110,3 +110,39 @@ def test_specs_resolve_plan_and_mpc_with_options(tmp_path) -> None:
         resolve_controller(f"mpc:{path}?replan=2", sc)
     with pytest.raises(FileNotFoundError, match="no trajectory"):
         resolve_controller(f"plan:{tmp_path / 'missing.npz'}", sc)
+
+
+def test_distinct_states_plan_once_per_group_and_skip_finished_engagements() -> None:
+    from dataclasses import replace
+
+    from agents.mpc import _distinct_states
+
+    sc = load_scenario("small_20v5", mode="P0", **SHORT)
+    sim = Simulator(sc, 5, seed=0, dtype=torch.float64)
+    att, dfd = initial_layout(sc, 0, dtype=torch.float64)
+    st = sim.reset(attacker_pos=att, defender_pos=dfd)
+    alive = st.attacker_alive.clone()
+    alive[2, 3] = False  # engagement 2 lost attacker 3
+    q = alive.to(st.attacker_q.dtype)
+    hvu_q = st.hvu_q.clone()
+    hvu_q[4] = 0.0  # engagement 4's HVU is gone: nothing to decide
+    reps, inverse, live = _distinct_states(replace(st, attacker_alive=alive, attacker_q=q, hvu_q=hvu_q))
+    assert live.tolist() == [True, True, True, True, False]
+    assert len(reps) == 2 and inverse[0] == inverse[1] == inverse[3] != inverse[2]
+    # equal flags but different positions: every engagement is planned on its own
+    moved = st.attacker_pos.clone()
+    moved[1] += 0.5
+    reps, inverse, _ = _distinct_states(replace(st, attacker_pos=moved))
+    assert len(reps) == 5 and sorted(inverse.tolist()) == [0, 1, 2, 3, 4]
+
+
+def test_mpc_plans_of_identical_engagements_equal_a_single_engagement() -> None:
+    sc = load_scenario("small_20v5", mode="P1", **SHORT)
+    plan = _plan(sc)
+    cps = []
+    for batch in (1, 3):
+        ctrl = RecedingHorizonController(plan, replan_every=2.0, iters=1, lr=0.2)
+        _run(sc, ctrl, batch=batch)
+        assert ctrl.stats[0]["planned"] == 1  # the deterministic engagements are one state
+        cps.append(ctrl.tracker.control_points)
+    assert torch.allclose(cps[0][0], cps[1][2], atol=1e-10) and torch.allclose(cps[1][0], cps[1][1])
