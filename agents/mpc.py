@@ -45,7 +45,10 @@ class RecedingHorizonController:
             or None: each engagement starts from its best heuristic guess (one batched rollout
             per guess, counted in the re-plan cost) and re-plans at t = 0.
         replan_every: seconds between re-plans.
-        iters: projected-Adam iterations per re-plan.
+        iters: projected-Adam iterations per re-plan. The defaults (every 5 s, one iteration, a
+            20 s window) are the cheapest setting that met the small_20v5 goal in the README's
+            table; more iterations against a short window did worse in P0 (they exploit the
+            window's myopia), a window to t_f did best and costs ~5x.
         mode: the model re-planned in ("P2" default, "P1", "P3").
         order: Bernstein order of the re-planned rest (default: the plan's, else 15).
         lr, lr_final: Adam's step, in position units (cosine decay over ``iters``).
@@ -61,7 +64,7 @@ class RecedingHorizonController:
     open_loop = False
     name = "mpc"
 
-    def __init__(self, plan: BernsteinTrajectory | None = None, replan_every: float = 5.0, iters: int = 3,
+    def __init__(self, plan: BernsteinTrajectory | None = None, replan_every: float = 5.0, iters: int = 1,
                  mode: str = "P2", order: int | None = None, lr: float = 0.3, lr_final: float | None = None,
                  objective: str = "log_hazard", w_attackers: float | None = None, w_defenders: float = 0.0,
                  window: float | None = 20.0, min_horizon: float = 2.0, omega: float = 1.0,
