@@ -92,14 +92,17 @@ class APGBatches:
 
 
 def apg_loss(sim: Simulator, ctrl: APGController, window: int | None, w_attackers: float,
-             w_defenders: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Roll ``ctrl`` from the simulator's state (at t = 0, Q = 1) to t_f; (B,) J and its terms.
+             w_defenders: float, n_max: int | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Roll ``ctrl`` from the simulator's state to t_f (or ``n_max`` steps); (B,) J and its terms.
 
     With ``window`` the state and the held action are detached every ``window`` physics steps;
-    the hazards of the windows are combined in log space and the defenders' losses summed.
+    the hazards of the windows are combined in log space and the defenders' losses summed. The
+    start may be any state (a P0 branch point: Q in {0, 1}); its Q enters D's weights.
     """
     st = sim.state
     remaining = int(sim.n_steps - int(st.step.max()))
+    if n_max is not None:
+        remaining = min(remaining, int(n_max))
     log_h0, log_att = [], []
     lost = torch.zeros_like(st.hvu_q)
     while remaining > 0:
@@ -117,6 +120,37 @@ def apg_loss(sim: Simulator, ctrl: APGController, window: int | None, w_attacker
     terms = log_hazard_terms(torch.logsumexp(torch.stack(log_h0), 0), torch.logsumexp(torch.stack(log_att), 0),
                              log_q_att0, lost)
     return log_hazard_objective(terms, w_attackers, w_defenders), terms
+
+
+def p0_branch(sim0: Simulator, sim: Simulator, ctrl: APGController, batches: APGBatches, cfg: TrainConfig,
+              it: int) -> torch.Tensor:
+    """Set ``sim`` (the differentiable mode) to where the policy takes a P0 realisation by a random time.
+
+    The P0 draws and the branch time are pure functions of (seed, iteration), so a resumed run
+    repeats them. Returns the (B,) weights of the engagements that still have something to decide
+    (a living HVU and a living attacker at the branch point).
+    """
+    from dataclasses import replace
+
+    import numpy as np
+
+    every = ctrl.action_repeat or max(1, round(0.5 / sim.dt))
+    last = max(0, (sim.n_steps - every) // every)
+    k_s = int(np.random.default_rng([cfg.seed, it]).integers(0, last + 1)) * every  # a decision time
+    sim0.reset(seed=[cfg.seed * 1_000_003 + it * sim0.batch_size + b for b in range(sim0.batch_size)],
+               attacker_pos=batches.attackers(it), defender_pos=batches.defenders)
+    ctrl.reset(sim0)
+    if k_s:
+        with torch.no_grad():
+            sim0.rollout(ctrl, n_steps=k_s)
+    st = sim0.state.detach()
+    keep = ((st.hvu_q > 0) & st.attacker_alive.any(-1)).to(st.hvu_q.dtype)
+    # the deterministic modes read Q (the realised flags) and keep every alive flag true
+    st = replace(st, attacker_alive=torch.ones_like(st.attacker_alive), defender_alive=torch.ones_like(st.defender_alive),
+                 hvu_alive=torch.ones_like(st.hvu_alive), hvu_log_q=torch.zeros_like(st.hvu_log_q))
+    sim.set_state(st)
+    ctrl.detach()
+    return keep
 
 
 def _lr(cfg: TrainConfig, it: int) -> float:
@@ -181,15 +215,21 @@ def train_apg(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
                             lambda tag, v: writer.add_scalar(tag, v, it), train_wall_s=elapsed(), engagement_seconds=eng_s)
 
     sim = Simulator(sc_train, batch_size=a.layouts, seed=cfg.seed)
+    sim0 = Simulator(scenario.replace(mode="P0"), batch_size=a.layouts, seed=cfg.seed) if a.branch_p0 else None
     bar = tqdm(total=a.iterations, initial=start, desc="train apg", unit="it", disable=not progress, dynamic_ncols=True)
     try:
         for it in range(start, a.iterations):
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, it)
-            sim.reset(attacker_pos=batches.attackers(it), defender_pos=batches.defenders)
-            ctrl.reset(sim)
-            j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders)
-            loss = j.mean()
+            if sim0 is None:
+                sim.reset(attacker_pos=batches.attackers(it), defender_pos=batches.defenders)
+                ctrl.reset(sim)
+                j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders)
+                loss = j.mean()
+            else:
+                keep = p0_branch(sim0, sim, ctrl, batches, cfg, it)
+                j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders, n_max=a.branch_window)
+                loss = (j * keep).sum() / keep.sum().clamp(min=1.0)
             opt.zero_grad()
             loss.backward()
             if not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in ctrl.policy.parameters()):

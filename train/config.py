@@ -166,6 +166,13 @@ class APGSection(_Strict):
     window: PosInt | None = None
     w_attackers: NonNeg = 1.0
     w_defenders: NonNeg = 0.0
+    # P0 branching: start each iteration's differentiable rollout from the state the current policy
+    # reaches in a P0 realisation (no gradient) at a random decision time, Q = the realised alive
+    # flags, and differentiate ``branch_window`` physics steps of ``mode`` from there (None: to
+    # t_f). The policy then learns what to do after P0's random losses, which a rollout of P2 from
+    # t = 0 never shows it (there the best open-loop plan is already optimal).
+    branch_p0: bool = False
+    branch_window: PosInt | None = 400
 
 
 class CheckpointSection(_Strict):

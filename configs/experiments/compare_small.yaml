@@ -13,5 +13,7 @@ controllers:
   - {label: Bernstein (P1), optimize: {mode: P1, iters: 60}}
   - {label: Bernstein (P2), optimize: {mode: P2, iters: 60}}
   - {label: Bernstein (P3), optimize: {mode: P3, iters: 60}}
+  - {label: plan tracking (P2 plan), spec: "plan:@Bernstein (P2)"}
+  - {label: MPC (P2 plan), spec: "mpc:@Bernstein (P2)?replan_every=5&iters=1"}
   - {label: PPO shared, train: {config: ppo_shared_small}}
   - {label: PPO centralised, train: {config: ppo_central_small}}
