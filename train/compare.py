@@ -214,6 +214,16 @@ def _optimized(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) ->
     return str(target)
 
 
+def _recorded_build_s(folder: Path) -> float | None:
+    """The optimisation's own wall time when the artefact was built (also when it is reused now)."""
+    import json
+
+    try:
+        return float(json.loads((folder / "optimize.json").read_text())["wall_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _trained(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> str:
     from .config import load_train_config
     from .training import train
@@ -256,6 +266,7 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print) -> dict[str, 
             spec = extra.pop("source")
         elif entry.optimize is not None:
             spec = _optimized(entry, cfg, folder, log)
+            extra["build_s"] = _recorded_build_s(folder)
         elif entry.train is not None:
             spec = _trained(entry, cfg, folder, log)
         else:
@@ -267,7 +278,7 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print) -> dict[str, 
         res = evaluate_controller(ctrl, scenario, mode=cfg.mode, runs=cfg.runs, seed=cfg.seed,
                                   layout_seed=cfg.layout_seed, dtype=dtype, attacker_layouts=layouts)
         cost = res.get("controller_cost", {})
-        row = {"label": entry.label, "source": spec, "build_s": 0.0 if per_layout else build_s,
+        row = {"label": entry.label, "source": spec, "build_s": 0.0 if per_layout else extra.get("build_s") or build_s,
                "per_layout_build_s": extra.get("per_layout_build_s", 0.0),
                "online_s_per_engagement": cost.get("replan_s_per_engagement", 0.0),
                **summary(res, curves=False)}
@@ -288,8 +299,8 @@ def comparison_markdown(rows: list[dict[str, Any]], cfg: CompareConfig) -> str:
     def iv(d: dict[str, float], fmt: str) -> str:
         return f"{d['mean']:{fmt}} [{d['lo']:{fmt}}, {d['hi']:{fmt}}]"
 
-    def secs(v: float) -> str:
-        return "-" if not v else (f"{v:.0f}" if v >= 10 else f"{v:.2g}")
+    def secs(v: float) -> str:  # below 10 ms: nothing to speak of
+        return "-" if not v or v < 0.01 else (f"{v:.0f}" if v >= 10 else f"{v:.2g}")
 
     head = ("| controller | HVU survival at t_f (95 % CI) | attackers destroyed | defenders lost | "
             "build, once (s) | build per layout (s) | online per engagement (s) |\n|---|---|---|---|---|---|---|\n")
