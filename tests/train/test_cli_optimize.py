@@ -39,5 +39,7 @@ def test_reproduce_quick(tmp_path) -> None:
     assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
     text = (out / "findings.md").read_text()
     assert "(a)" in text and "(b)" in text and "P1" in text
-    for f in ("a_trajectories.png", "a_survival.png", "b_models.png", "b_trajectories.png", "reproduce.json"):
+    for f in ("a_trajectories.png", "a_survival.png", "b_models.png", "b_trajectories.png", "b_strength.png",
+              "reproduce.json"):
         assert (out / f).exists(), f
+    assert "Plan strength" in text and "| 1.00 |" in text and "Objective J by iteration" in text

@@ -61,3 +61,16 @@ def test_a_bad_spec_fails_before_anything_is_built(tmp_path) -> None:
 def test_a_reference_to_a_later_or_missing_label_is_a_config_error() -> None:
     with pytest.raises(ValueError, match="@nope"):
         _cfg(controllers=[dict(label="mpc", spec="mpc:@nope")])
+
+
+def test_evaluate_cli_heldout_layouts_and_dtype(tmp_path) -> None:
+    import json
+
+    from train.cli import main
+
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--controller", "greedy", "--scenario", "small_20v5", "--heldout-layouts", "2", "--runs", "3",
+                 "--dtype", "float64", "--set", "t_final=4", "--out", str(out), "--no-progress"]) == 0
+    e = json.loads((out / "evaluation.json").read_text())
+    assert e["runs"] == 6 and e["layouts"] == [HELDOUT_LAYOUT_BASE, HELDOUT_LAYOUT_BASE + 1]
+    assert main(["evaluate", "--controller", "greedy", "--scenario", "small_20v5", "--heldout-layouts", "-1"]) == 2

@@ -34,6 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
     p.add_argument("--layout-seed", type=int, default=None,
                    help="shared initial layout (default: the trajectory's, else 0); -1: one layout per run")
+    p.add_argument("--heldout-layouts", type=int, default=0, metavar="L",
+                   help="evaluate on L held-out attacker layouts (never used to fit anything) against the defenders "
+                        "of --layout-seed, --runs draws each (default 0: the one layout)")
+    p.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="simulator precision (default float32)")
     add_set(p, dest="set")
     p.add_argument("--out", default=None, help="folder for evaluation.json and figures (default: print only)")
     add_threads(p)
@@ -59,11 +63,20 @@ def run(args: argparse.Namespace) -> int:
         sc = load_scenario(scenario, **dict(meta.get("config", {}).get("overrides") or {}), mode=args.mode)
     layout = args.layout_seed if args.layout_seed is not None else int(meta.get("layout_seed", 0))
     layout = None if layout < 0 else layout
+    if args.heldout_layouts < 0:
+        raise ValueError(f"--heldout-layouts must be >= 0, got {args.heldout_layouts}")
+    heldout = None
+    if args.heldout_layouts:
+        from swarm_env.rng import heldout_layout_seeds
+
+        heldout = heldout_layout_seeds(args.heldout_layouts)
+        layout = 0 if layout is None else layout
     out = make_run_dir(args.out, {"evaluate": options(args), "scenario": sc.to_dict()}, seed=args.seed) if args.out else None
     with incomplete(out) if out is not None else contextlib.nullcontext():
         with step_bar(sc.n_steps, f"evaluate {sc.name} {args.mode}", not args.no_progress) as bar:
             res = evaluate_controller(Counted(ctrl, bar), sc, args.mode, args.runs, args.seed, layout,
-                                      record_positions=out is not None)
+                                      record_positions=out is not None, dtype=getattr(torch, args.dtype),
+                                      attacker_layouts=heldout)
         _report(res, sc, args, out)
     return 0
 

@@ -40,6 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stationary-iters", type=int, default=10, help="Adam iterations from the stationary start")
     p.add_argument("--mode-a", default="P2", choices=["P1", "P2", "P3"], help="model optimised for finding (a)")
     p.add_argument("--time-limit", type=float, default=540.0, help="seconds per optimisation")
+    p.add_argument("--dtype", default="float64", choices=["float32", "float64"],
+                   help="precision of the evaluations (default float64; the optimisations run in float32)")
+    p.add_argument("--blends", default="0,0.3,0.5,0.55,0.6,0.65,0.7,0.75,0.8,0.9,1",
+                   help="plan strengths a of finding (b)'s sweep C_stat + a (C_opt - C_stat), comma-separated")
     add_threads(p)
     add_no_progress(p)
 
@@ -50,7 +54,7 @@ def _opt_args(args, scenario: str, mode: str, out: Path, overrides: list[str]) -
         iters=args.iters, stationary_iters=args.stationary_iters, starts="heuristic,stationary", lr=0.3,
         lr_final=0.03, objective="log_hazard", w_attackers=None, w_defenders=0.0, layouts=1, dtype="float32",
         time_limit=args.time_limit,
-        checkpoint_every=5, resume=False, set=overrides, threads=None, no_progress=args.no_progress)
+        checkpoint_every=5, resume=True, set=overrides, threads=None, no_progress=args.no_progress)
 
 
 def _fmt_iv(iv: dict[str, float], digits: int = 3) -> str:
@@ -76,8 +80,10 @@ def finding_a(args, out: Path, scenario: str, overrides: list[str]) -> dict[str,
                                 argv=["swarm", "reproduce"])
     evals = {}
     for name, ctrl in (("stationary", StationaryController()), ("optimised", TrajectoryController(res.trajectory))):
-        evals[name] = evaluate_controller(ctrl, sc, "P0", args.runs, args.seed, args.layout_seed, record_positions=True)
-        det = {m: evaluate_controller(ctrl, sc, m, 1, args.seed, args.layout_seed, record_positions=(m == args.mode_a))
+        evals[name] = evaluate_controller(ctrl, sc, "P0", args.runs, args.seed, args.layout_seed, record_positions=True,
+                                          dtype=_dtype(args))
+        det = {m: evaluate_controller(ctrl, sc, m, 1, args.seed, args.layout_seed, record_positions=(m == args.mode_a),
+                                      dtype=_dtype(args))
                for m in ("P1", "P2", "P3")}
         evals[name + "_det"] = det
     _traj_figure([(f"{n}: {hvu_loss_text(evals[n + '_det'][args.mode_a]['hvu_one_minus_q0'])} ({args.mode_a})",
@@ -107,7 +113,7 @@ def finding_b(args, out: Path, scenario: str, overrides: list[str]) -> dict[str,
     res, opt = run_optimisation(_opt_args(args, scenario, "P2", out / "runs" / "b_optimize", overrides),
                                 argv=["swarm", "reproduce"])
     ctrl = TrajectoryController(res.trajectory)
-    evals = {m: evaluate_controller(ctrl, sc, m, args.runs if m == "P0" else 1, args.seed, args.layout_seed,
+    evals = {m: evaluate_controller(ctrl, sc, m, args.runs if m == "P0" else 1, args.seed, args.layout_seed, dtype=_dtype(args),
                                     record_positions=(m in ("P0", "P2"))) for m in ("P0", "P1", "P2", "P3")}
     plot_survival({(f"P0 ({args.runs} runs)" if m == "P0" else m): r["curves"] for m, r in evals.items()},
                   out / "b_models.png", title=f"{sc.name}: P2-optimised trajectories in each model")
@@ -126,8 +132,21 @@ def finding_b(args, out: Path, scenario: str, overrides: list[str]) -> dict[str,
     p0h = evals["P0"]["hvu_survival"]
     p1_over = bool(evals["P1"]["hvu_survival"]["mean"] > p0h["hi"])
     p23_better = bool(max(table["P2"]["mean_abs_all"], table["P3"]["mean_abs_all"]) < table["P1"]["mean_abs_all"])
+    from train.findings import plan_strength_sweep, plot_plan_strength
+
+    alphas = [float(v) for v in args.blends.split(",") if v.strip()]
+    sweep = plan_strength_sweep(res.trajectory, sc, alphas, args.runs, args.seed, args.layout_seed, _dtype(args))
+    plot_plan_strength(sweep, out / "b_strength.png", f"{sc.name}: blends of the P2-optimised plan with the stationary one")
+    trace = [h["objective"] for h in res.history if h["start"] == "heuristic"]
     return dict(scenario=sc.name, optimisation=opt, models={m: summary(r, curves=False) for m, r in evals.items()},
-                error_vs_p0=table, p1_overestimates_hvu=p1_over, p2_p3_track_better=p23_better)
+                error_vs_p0=table, p1_overestimates_hvu=p1_over, p2_p3_track_better=p23_better, strength=sweep,
+                objective_trace=trace)
+
+
+def _dtype(args):
+    import torch
+
+    return getattr(torch, getattr(args, "dtype", "float64"))
 
 
 def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
@@ -165,9 +184,13 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
                    "only show that the pipeline runs; `swarm reproduce` without --quick tests the finding.")
     L += ["", verdict, "", "![trajectories](a_trajectories.png)", "", "![P0 survival](a_survival.png)", ""]
     ob = b["optimisation"]
+    tr = b.get("objective_trace") or []
+    trace = ", ".join(f"{v:.5g}" for v in tr[:6]) + (f", ..., {tr[-1]:.5g}" if len(tr) > 6 else "")
     L += [f"## (b) {b['scenario']}: P2-optimised trajectories in P0, P1, P2 and P3", "",
-          f"P2 optimisation (order {ob['order']}): hazard {ob['hazard']:.4g}, 1 - Q0(tf) = {ob['one_minus_q0']:.3g}, "
-          f"{ob['wall_s']:.0f} s.", "",
+          f"P2 optimisation (order {ob['order']}, objective {ob.get('objective_name', 'log_hazard')}: J = log H0 - "
+          f"w_att log D): log10 of the HVU's hazard {ob.get('log10_hazard', float('nan')):.5g}, 1 - Q0(tf) = "
+          f"{ob['one_minus_q0']:.3g}, {ob['wall_s']:.0f} s. Objective J by iteration from the heuristic start "
+          f"(iteration 0 first): {trace}.", "",
           "| model | HVU survival at t_f | attackers destroyed | defenders lost |", "|---|---|---|---|"]
     for m, r in b["models"].items():
         L.append(f"| {m} | {_fmt_iv(r['hvu_survival'])} | {_fmt_iv(r['attackers_destroyed'], 1)} | "
@@ -192,7 +215,38 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
                  "here the advantage of P2 and P3 is in the attacker and defender curves only, unlike the paper, where "
                  "P1 alone overestimates the HVU's survival.")
     L += ["", "![models](b_models.png)", "", "![trajectories](b_trajectories.png)", ""]
+    if b.get("strength"):
+        from train.findings import plan_strength_markdown
+
+        L += ["### Plan strength: where each model changes its verdict", "", plan_strength_markdown(b["strength"], args.runs)]
+        L += _strength_findings(b["strength"])
+        L += ["", "![plan strength](b_strength.png)", ""]
     return "\n".join(L)
+
+
+def _strength_findings(rows: list[dict[str, Any]]) -> list[str]:
+    """Statements computed from the sweep: over-estimation, sharpness of the transition, timing."""
+    a = np.array([r["alpha"] for r in rows])
+    y = {m: np.array([r[m]["hvu_survival"]["mean"] for r in rows]) for m in ("P0", "P1", "P2", "P3")}
+    hi = np.array([r["P0"]["hvu_survival"]["hi"] for r in rows])
+
+    def width(v: np.ndarray) -> str:  # the a-range over which survival climbs from 0.1 to 0.9
+        lo_a = a[np.flatnonzero(v >= 0.1)[0]] if (v >= 0.1).any() else None
+        hi_a = a[np.flatnonzero(v >= 0.9)[0]] if (v >= 0.9).any() else None
+        return "never reaches 0.9" if hi_a is None else f"0.1 -> 0.9 between a = {lo_a:.2f} and {hi_a:.2f}"
+
+    out = [""]
+    over = {m: int(np.sum(y[m] > hi)) for m in ("P1", "P2", "P3")}
+    out.append(f"- Above P0's 95 % interval (of the {len(rows)} blends): "
+               + ", ".join(f"{m} at {over[m]}" for m in over) + ".")
+    out.append("- How sharply survival rises with the plan's strength: "
+               + "; ".join(f"{m} {width(y[m])}" for m in ("P0", "P1", "P2", "P3")) + ".")
+    lags = {m: [r[m]["half_time"] - r["P0"]["half_time"] for r in rows
+                if r[m]["half_time"] is not None and r["P0"]["half_time"] is not None] for m in ("P1", "P2", "P3")}
+    out.append("- When the HVU is lost in both, each model loses it later than P0 by (mean over blends): "
+               + ", ".join(f"{m} {np.mean(v):+.1f} s ({len(v)} blends)" if v else f"{m} n/a" for m, v in lags.items())
+               + ".")
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -208,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
         ov = ["t_final=8"]
         args.runs = min(args.runs, 16)
         args.iters, args.stationary_iters = min(args.iters, 2), min(args.stationary_iters, 1)
+        args.blends = "0,0.5,1"
     else:
         sa, sb, ov = "paper_100v25", "paper_50v50", []
     make_run_dir(out / "runs", {"reproduce": options(args)}, seed=args.seed)
