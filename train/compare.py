@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from swarm_env import load_scenario
 
-from .config import ConfigError, read_config
+from .config import ConfigError, format_validation_error, read_config
 from .runs import atomic_write_text, make_run_dir, write_json
 
 __all__ = ["CompareConfig", "load_compare_config", "run_comparison"]
@@ -109,8 +109,7 @@ def load_compare_config(spec: str | os.PathLike[str] | dict[str, Any], overrides
     try:
         return CompareConfig(**data)
     except ValidationError as exc:
-        lines = [f"{'.'.join(map(str, e['loc']))}: {e['msg'].removeprefix('Value error, ')}" for e in exc.errors()]
-        raise ConfigError(f"invalid comparison config ({source}):\n  " + "\n  ".join(lines)) from None
+        raise ConfigError(format_validation_error(exc, "comparison", source, CompareConfig, overrides)) from None
 
 
 def _slug(label: str) -> str:

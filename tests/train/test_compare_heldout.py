@@ -74,3 +74,13 @@ def test_evaluate_cli_heldout_layouts_and_dtype(tmp_path) -> None:
     e = json.loads((out / "evaluation.json").read_text())
     assert e["runs"] == 6 and e["layouts"] == [HELDOUT_LAYOUT_BASE, HELDOUT_LAYOUT_BASE + 1]
     assert main(["evaluate", "--controller", "greedy", "--scenario", "small_20v5", "--heldout-layouts", "-1"]) == 2
+
+
+def test_compare_config_errors_name_the_key_with_a_did_you_mean() -> None:
+    from train.compare import load_compare_config
+
+    with pytest.raises(ConfigError) as exc:
+        load_compare_config("compare_closed_loop_small", ["heldout_layout=3"])
+    msg = str(exc.value)
+    assert "unknown key 'heldout_layout'" in msg and "did you mean 'heldout_layouts'" in msg and "--set" in msg
+    assert "Extra inputs" not in msg
