@@ -149,7 +149,8 @@ def check_specs(cfg: CompareConfig) -> None:
         raise ConfigError("invalid controller spec(s), nothing was run:\n  " + "\n  ".join(errors))
 
 
-def _optimized_per_layout(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> tuple[Any, dict]:
+def _optimized_per_layout(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log,
+                          progress: bool = True) -> tuple[Any, dict]:
     """Per-layout plans for the held-out set (one batched optimisation), as one controller."""
     import numpy as np
     import torch
@@ -175,7 +176,7 @@ def _optimized_per_layout(entry: ControllerEntry, cfg: CompareConfig, folder: Pa
         bad = sorted(set(opts) - allowed)
         if bad:
             raise ConfigError(f"controller {entry.label!r}: optimize takes {sorted(allowed)} per layout, got {bad}")
-        res = optimize_layouts(sc, layouts, layout_seed=cfg.layout_seed, progress=True, **opts)
+        res = optimize_layouts(sc, layouts, layout_seed=cfg.layout_seed, progress=progress, **opts)
         cp, per_layout_s = res["control_points"], res["wall_s_per_layout"]
         import io
 
@@ -194,7 +195,7 @@ def _optimized_per_layout(entry: ControllerEntry, cfg: CompareConfig, folder: Pa
     return ctrl, dict(source=str(target), per_layout_build_s=per_layout_s)
 
 
-def _optimized(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> str:
+def _optimized(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log, progress: bool = True) -> str:
     from agents.optimizer import OptimizeConfig, optimize_trajectories
 
     target = folder / "trajectory.npz"
@@ -206,7 +207,7 @@ def _optimized(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) ->
     ocfg = OptimizeConfig(scenario=cfg.scenario, layout_seed=cfg.layout_seed,
                           overrides=dict(cfg.scenario_overrides), **opts)
     res = optimize_trajectories(ocfg, checkpoint=folder / "checkpoint.npz", resume=(folder / "checkpoint.npz").exists(),
-                                progress=True)
+                                progress=progress)
     res.trajectory.save(target)
     write_json(folder / "optimize.json", {"config": {k: v for k, v in vars(ocfg).items()}, "info": res.info,
                                           "wall_s": res.wall_s})
@@ -223,7 +224,7 @@ def _recorded_build_s(folder: Path) -> float | None:
         return None
 
 
-def _trained(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> str:
+def _trained(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log, progress: bool = True) -> str:
     from .config import load_train_config
     from .training import train
 
@@ -233,11 +234,11 @@ def _trained(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log) -> s
     assert entry.train is not None
     tcfg = load_train_config(entry.train["config"], [*cfg.train_set, *entry.train.get("set", [])])
     resume = (folder / "checkpoints" / "checkpoint.json").exists()
-    train(tcfg, folder, resume=resume, progress=True)
+    train(tcfg, folder, resume=resume, progress=progress)
     return str(folder)
 
 
-def run_comparison(cfg: CompareConfig, out: str | Path, log=print) -> dict[str, Any]:
+def run_comparison(cfg: CompareConfig, out: str | Path, log=print, progress: bool = True) -> dict[str, Any]:
     """Build (or reuse) every controller, evaluate all on the same draws, write table and figure."""
     import torch
 
@@ -248,8 +249,8 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print) -> dict[str, 
 
     check_specs(cfg)
     out = Path(out)
-    make_run_dir(out, {"compare": cfg.model_dump()}, seed=cfg.seed)
     scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+    make_run_dir(out, {"compare": cfg.model_dump(), "scenario": scenario.replace(mode=cfg.mode).to_dict()}, seed=cfg.seed)
     layouts = cfg.attacker_layouts
     dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
     rows: list[dict[str, Any]] = []
@@ -261,13 +262,13 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print) -> dict[str, 
         ctrl = None
         per_layout = layouts is not None and entry.optimize is not None and "layouts" not in entry.optimize
         if per_layout:
-            ctrl, extra = _optimized_per_layout(entry, cfg, folder, log)
+            ctrl, extra = _optimized_per_layout(entry, cfg, folder, log, progress)
             spec = extra.pop("source")
         elif entry.optimize is not None:
-            spec = _optimized(entry, cfg, folder, log)
+            spec = _optimized(entry, cfg, folder, log, progress)
             extra["build_s"] = _recorded_build_s(folder)
         elif entry.train is not None:
-            spec = _trained(entry, cfg, folder, log)
+            spec = _trained(entry, cfg, folder, log, progress)
         else:
             spec = _substitute(entry.spec, built)
         built[entry.label] = spec

@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import yaml
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
 from tqdm.auto import tqdm
@@ -55,7 +56,7 @@ from swarm_env.vec_env import make_vec_env
 
 from .config import TrainConfig, algo_class
 from .evaluation import evaluate_controller, summary
-from .runs import atomic_write_bytes, clean_stale_tmp, lock_run_dir, make_run_dir, write_json
+from .runs import atomic_write_bytes, atomic_write_text, clean_stale_tmp, lock_run_dir, make_run_dir, write_json
 
 __all__ = ["build_model", "latest_checkpoint", "train"]
 
@@ -573,6 +574,9 @@ def open_run(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, 
         if (run / "checkpoints").exists():
             raise FileExistsError(f"{run} already holds a training run; use --resume {run} or a new --out")
         make_run_dir(run, {"train": cfg.to_dict()}, argv=argv, seed=cfg.seed)
+        # the resolved scenario the run trains on, beside config.yaml (which stays a loadable training config)
+        sc = load_scenario(cfg.scenario, **cfg.scenario_overrides).replace(mode=cfg.env.mode)
+        atomic_write_text(run / "scenario.yaml", yaml.safe_dump(sc.to_dict(), sort_keys=False))
     else:
         stale = clean_stale_tmp(run)
         if stale:

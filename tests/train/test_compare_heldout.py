@@ -84,3 +84,17 @@ def test_compare_config_errors_name_the_key_with_a_did_you_mean() -> None:
     msg = str(exc.value)
     assert "unknown key 'heldout_layout'" in msg and "did you mean 'heldout_layouts'" in msg and "--set" in msg
     assert "Extra inputs" not in msg
+
+
+def test_compare_cli_no_progress_and_the_resolved_scenario_in_config_yaml(tmp_path, capsys) -> None:
+    import yaml
+
+    from train.cli import main
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(dict(name="c", scenario="small_20v5", scenario_overrides=TINY, runs=2,
+                                       controllers=[dict(label="stationary", spec="stationary")])))
+    out = tmp_path / "out"
+    assert main(["compare", "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["scenario"]["t_final"] == 6.0 and saved["scenario"]["mode"] == "P0"

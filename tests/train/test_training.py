@@ -41,6 +41,8 @@ def test_train_cli_produces_a_loadable_model_and_run_folder(tmp_path, capsys):
               "results.json", "eval_history.json", "checkpoints/checkpoint.json"):
         assert (out / f).exists(), f
     assert list((out / "tb").rglob("events.out.tfevents.*"))
+    sc = yaml.safe_load((out / "scenario.yaml").read_text())  # the resolved scenario, with the mode trained in
+    assert sc["name"] == TINY["scenario"] and sc["mode"] == TINY.get("env", {}).get("mode", "P2")
     res = json.loads((out / "results.json").read_text())
     assert res["timesteps"] == 480
     hist = json.loads((out / "eval_history.json").read_text())

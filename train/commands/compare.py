@@ -12,7 +12,7 @@ from pathlib import Path
 
 from agents.policy import SB3_ZIP_NOTE
 
-from ._args import add_set, add_threads
+from ._args import add_no_progress, add_set, add_threads
 
 NAME = "compare"
 HELP = "Compare heuristics, Bernstein optimisations and learned policies under the same P0 Monte Carlo."
@@ -24,6 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_set(p, "config key, dotted for sections")
     p.add_argument("--out", help="output folder (default runs/compare/NAME); reused artefacts are kept")
     add_threads(p)
+    add_no_progress(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,6 +35,6 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     cfg = load_compare_config(args.config, args.overrides)
     out = Path(args.out) if args.out else Path("runs") / "compare" / cfg.name
-    run_comparison(cfg, out)
+    run_comparison(cfg, out, progress=not args.no_progress)
     print(f"wrote {out / 'comparison.md'}, {out / 'comparison.json'} and {out / 'comparison.png'}")
     return 0
