@@ -16,14 +16,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .heuristics import GreedyPursuit, ScreenFormation
+from .heuristics import GreedyPursuit, RandomController, ScreenFormation
 from .registry import available_names, register_name, register_resolver, resolve_controller
 
-__all__ = ["GreedyPursuit", "ScreenFormation", "available_names", "register_name", "register_resolver",
+__all__ = ["GreedyPursuit", "RandomController", "ScreenFormation", "available_names", "register_name", "register_resolver",
            "resolve_controller"]
 
 register_name("greedy", lambda scenario: GreedyPursuit())
 register_name("screen", lambda scenario: ScreenFormation())
+register_name("random", lambda scenario: RandomController())  # uniform random accelerations (a baseline)
 
 
 @register_resolver

@@ -16,7 +16,7 @@ from scipy.optimize import linear_sum_assignment
 
 from swarm_env import SimState, Simulator
 
-__all__ = ["GreedyPursuit", "ScreenFormation", "pd_track"]
+__all__ = ["GreedyPursuit", "RandomController", "ScreenFormation", "pd_track"]
 
 
 def pd_track(state: SimState, target: torch.Tensor, u_max: float, omega: float = 0.6) -> torch.Tensor:
@@ -149,3 +149,24 @@ class ScreenFormation(_Replanning):
             rows, cols = linear_sum_assignment(cost)
             target[b, dfd[rows]] = slots[cols]
         return torch.as_tensor(target, dtype=state.defender_pos.dtype, device=state.defender_pos.device)
+
+
+class RandomController:
+    """Uniform random accelerations in [-u_max, u_max], from its own seeded generator."""
+
+    name = "random"
+    open_loop = False
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+        self._gen = torch.Generator().manual_seed(seed)
+        self._u_max = 1.0
+
+    def reset(self, sim: Simulator) -> None:
+        self._gen = torch.Generator().manual_seed(self.seed)
+        self._u_max = float(sim.scenario.defender_max_accel)
+
+    def __call__(self, state: SimState) -> torch.Tensor:
+        shape = state.defender_pos.shape
+        u = torch.rand(shape, generator=self._gen, dtype=torch.float64) * 2.0 - 1.0
+        return (u * self._u_max).to(state.defender_pos.dtype)

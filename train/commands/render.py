@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from agents import register_name
+from agents import RandomController
 from agents import resolve_controller as agents_resolve
 
 from ._args import add_no_progress, add_threads
@@ -32,35 +32,6 @@ NAME = "render"
 HELP = ("Write an animation (.gif, or .mp4 when an mp4 writer is installed) or an interactive 3-D HTML replay of one "
         "engagement under a controller.")
 FORMATS = ("gif", "mp4", "html")
-
-
-class RandomController:
-    """Uniform random accelerations in [-u_max, u_max], from its own seeded generator."""
-
-    name = "random"
-    open_loop = False
-
-    def __init__(self, seed: int = 0) -> None:
-        self.seed = seed
-        self._gen = torch.Generator().manual_seed(seed)
-        self._u_max = 1.0
-
-    def reset(self, sim: Any) -> None:
-        self._gen = torch.Generator().manual_seed(self.seed)
-        self._u_max = float(sim.scenario.defender_max_accel)
-
-    def __call__(self, state: Any) -> torch.Tensor:
-        shape = state.defender_pos.shape
-        u = torch.rand(shape, generator=self._gen, dtype=torch.float64) * 2.0 - 1.0
-        return (u * self._u_max).to(state.defender_pos.dtype)
-
-
-def _random(scenario: Any) -> RandomController:
-    return RandomController()
-
-
-# `random` is a controller name of every command (simulate, evaluate, compare, render ...), not of render only
-register_name("random", _random)
 
 
 def resolve_controller(name: str, seed: int = 0, scenario: Any = None) -> Any:
