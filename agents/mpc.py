@@ -59,6 +59,8 @@ class RecedingHorizonController:
         omega: bandwidth of the tracking feedback (:class:`PlanTracker`).
         check_start: as :class:`PlanTracker` (False: a plan from another layout is tracked from
             wherever the defenders start).
+        max_batch: at most this many engagements per batched optimisation (the backward pass of
+            a paper_50v50 window holds ~80 MB per engagement).
     """
 
     open_loop = False
@@ -68,7 +70,7 @@ class RecedingHorizonController:
                  mode: str = "P2", order: int | None = None, lr: float = 0.3, lr_final: float | None = None,
                  objective: str = "log_hazard", w_attackers: float | None = None, w_defenders: float = 0.0,
                  window: float | None = 20.0, min_horizon: float = 2.0, omega: float = 1.0,
-                 check_start: bool = True) -> None:
+                 check_start: bool = True, max_batch: int = 64) -> None:
         if not replan_every > 0:
             raise ValueError(f"replan_every must be > 0 seconds, got {replan_every!r}")
         if isinstance(iters, bool) or not isinstance(iters, int) or iters < 0:
@@ -85,6 +87,9 @@ class RecedingHorizonController:
         self.lr = lr
         self.lr_final = lr if lr_final is None else lr_final
         self.objective, self.w_attackers, self.w_defenders = objective, w_attackers, w_defenders
+        if isinstance(max_batch, bool) or not isinstance(max_batch, int) or max_batch < 1:
+            raise ValueError(f"max_batch must be a positive integer, got {max_batch!r}")
+        self.max_batch = max_batch
         self.window = None if window is None else float(window)
         self.min_horizon = float(min_horizon)
         self.tracker = PlanTracker(plan, omega=omega, check_start=check_start)
@@ -140,15 +145,25 @@ class RecedingHorizonController:
         new = warm.copy()
         info: dict[str, Any] = dict(t=t_r, kind="replan", batch=state.step.shape[0], planned=len(reps))
         if len(reps):
-            sub = state.index(torch.as_tensor(reps))
-            obj = self._objective(sub, self.window)
-            x0 = obj.projection(warm[reps][..., 2:, :])
-            j0, _, info0 = obj.evaluate(x0)
-            st = adam_iterations(obj, AdamState.start(x0, j0, info0), self.iters, self.lr, self.lr_final)
-            planned = obj.control_points(st.best_x)  # (G, M, n + 1, 3)
+            # the problems are independent: optimised in chunks of at most max_batch (memory of the
+            # backward pass), which changes nothing but the peak memory
+            parts, before, after, improved, rollouts = [], [], [], [], 0
+            for lo in range(0, len(reps), self.max_batch):
+                chunk = reps[lo : lo + self.max_batch]
+                obj = self._objective(state.index(torch.as_tensor(chunk)), self.window)
+                x0 = obj.projection(warm[chunk][..., 2:, :])
+                j0, _, info0 = obj.evaluate(x0)
+                st = adam_iterations(obj, AdamState.start(x0, j0, info0), self.iters, self.lr, self.lr_final)
+                parts.append(obj.control_points(st.best_x))  # (G_chunk, M, n + 1, 3)
+                before.append(j0)
+                after.append(st.best_loss)
+                improved.append(st.best_loss < j0 - 1e-9)
+                rollouts += obj.n_evals
+            planned = np.concatenate(parts)
             new[live] = planned[inverse[live]]
-            info.update(rollouts=obj.n_evals, improved=float(np.mean(st.best_loss < j0 - 1e-9)),
-                        objective_before=float(np.mean(j0)), objective_after=float(np.mean(st.best_loss)))
+            info.update(rollouts=rollouts, improved=float(np.mean(np.concatenate(improved))),
+                        objective_before=float(np.mean(np.concatenate(before))),
+                        objective_after=float(np.mean(np.concatenate(after))))
         # a kept plan continues from the measured state too: its first two points are re-fixed
         pos = state.defender_pos.detach().double().cpu().numpy()
         vel = state.defender_vel.detach().double().cpu().numpy()

@@ -146,3 +146,14 @@ def test_mpc_plans_of_identical_engagements_equal_a_single_engagement() -> None:
         assert ctrl.stats[0]["planned"] == 1  # the deterministic engagements are one state
         cps.append(ctrl.tracker.control_points)
     assert torch.allclose(cps[0][0], cps[1][2], atol=1e-10) and torch.allclose(cps[1][0], cps[1][1])
+
+
+def test_mpc_in_chunks_plans_exactly_as_in_one_batch() -> None:
+    sc = load_scenario("small_20v5", mode="P0", **SHORT)
+    plan = _plan(sc)
+    cps = []
+    for max_batch in (64, 2):
+        ctrl = RecedingHorizonController(plan, replan_every=3.0, iters=1, lr=0.2, max_batch=max_batch)
+        _run(sc, ctrl, batch=6, seed=3)
+        cps.append(ctrl.tracker.control_points)
+    assert torch.allclose(cps[0], cps[1], atol=1e-9)
