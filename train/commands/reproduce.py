@@ -160,7 +160,8 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
           "layout and the same random draws (paired comparison).", ""]
     oa = a["optimisation"]
     L += [f"## (a) {a['scenario']}: stationary against optimised defenders", "",
-          f"Optimised in {a['opt_mode']} (order {oa['order']}): objective -log Q0(tf) = {oa['hazard']:.4g}, "
+          f"Optimised in {a['opt_mode']} (order {oa['order']}, objective {oa.get('objective_name', 'log_hazard')}): "
+          f"HVU hazard -log Q0(tf) = {oa['hazard']:.4g}, "
           f"1 - Q0(tf) = {oa['one_minus_q0']:.3g}, max |acceleration control point| = "
           f"{oa['max_abs_accel_control_point']:.3f} <= u_max = {oa['u_max']:g}, {oa['wall_s']:.0f} s, "
           f"{oa['n_rollouts']} rollouts.", "",
@@ -209,7 +210,12 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
           f"**{'yes' if b['p1_overestimates_hvu'] else 'no'}**.",
           ]
     e = b["error_vs_p0"]
-    if min(e["P2"]["hvu"]["final"], e["P3"]["hvu"]["final"]) >= e["P1"]["hvu"]["final"] - 0.02:
+    if max(abs(e[m]["hvu"]["final"]) for m in ("P1", "P2", "P3")) < 0.05:
+        L.append(f"- On this plan every model agrees with P0 on the HVU within 0.05 (HVU error at t_f: P1 "
+                 f"{e['P1']['hvu']['final']:+.3f}, P2 {e['P2']['hvu']['final']:+.3f}, P3 {e['P3']['hvu']['final']:+.3f}): "
+                 "a plan this strong separates the models only in the attacker and defender curves; the "
+                 "plan-strength sweep below shows where their HVU verdicts part.")
+    elif min(e["P2"]["hvu"]["final"], e["P3"]["hvu"]["final"]) >= e["P1"]["hvu"]["final"] - 0.02:
         L.append(f"- But P2 and P3 overestimate the HVU's survival as much as P1 does (HVU error at t_f: P1 "
                  f"{e['P1']['hvu']['final']:+.3f}, P2 {e['P2']['hvu']['final']:+.3f}, P3 {e['P3']['hvu']['final']:+.3f}): "
                  "here the advantage of P2 and P3 is in the attacker and defender curves only, unlike the paper, where "
@@ -246,6 +252,15 @@ def _strength_findings(rows: list[dict[str, Any]]) -> list[str]:
     out.append("- When the HVU is lost in both, each model loses it later than P0 by (mean over blends): "
                + ", ".join(f"{m} {np.mean(v):+.1f} s ({len(v)} blends)" if v else f"{m} n/a" for m, v in lags.items())
                + ".")
+    worst = {m: float(np.max(np.abs(y[m] - y["P0"]))) for m in ("P1", "P2", "P3")}
+    out.append(
+        "- **What holds of the paper's claim**: P1 overestimates the HVU's survival wherever the plan is not "
+        f"overwhelming (above P0's interval at {over['P1']} of {len(rows)} blends), and P2 and P3 are closer to P0 "
+        f"(at {over['P2']} and {over['P3']}). **What does not**: P2 and P3 are nearly all-or-nothing in the plan's "
+        f"strength where P0 moves smoothly, so in the transition they still miss by half (largest HVU error over the "
+        f"blends: P1 {worst['P1']:.2f}, P2 {worst['P2']:.2f}, P3 {worst['P3']:.2f}), and where the HVU is lost they "
+        "lose it later than P0. A plan validated only in P2 or P3 can sit just past their cliff and still lose the HVU "
+        "in P0: validate by P0 Monte Carlo.")
     return out
 
 
