@@ -28,7 +28,10 @@ def _interrupt(argv: list[str], ready, tmp_path: Path, timeout: float = 240.0) -
     out, err = tmp_path / "stdout", tmp_path / "stderr"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     with open(out, "w") as fo, open(err, "w") as fe:
-        proc = subprocess.Popen([sys.executable, "-m", "train.cli", *argv], cwd=ROOT, stdout=fo, stderr=fe, env=env)
+        # SIGINT's default action in the child: a shell's background job (nohup, `cmd &`) inherits SIGINT
+        # ignored, and Python then never raises KeyboardInterrupt, whatever the command does
+        proc = subprocess.Popen([sys.executable, "-m", "train.cli", *argv], cwd=ROOT, stdout=fo, stderr=fe, env=env,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         t0 = time.monotonic()
         while not ready() and proc.poll() is None and time.monotonic() - t0 < timeout:
             time.sleep(0.2)
