@@ -13,6 +13,17 @@ from swarm_env import load_scenario
 SMALL = dict(t_final=6.0, attacker_distance=14.0)
 
 
+def _directional_checks(obj, x, g, eps: float, n: int = 3, seed: int = 1):
+    """(autograd, central finite difference) of J along ``n`` random unit directions."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        d = rng.normal(size=x.shape)
+        d /= np.linalg.norm(d)
+        out.append((float((g * d).sum()), (obj.value(x + eps * d)[0] - obj.value(x - eps * d)[0]) / (2 * eps)))
+    return out
+
+
 @pytest.mark.parametrize("mode", ["P1", "P2", "P3"])
 def test_autograd_gradient_matches_finite_differences(mode: str) -> None:
     sc = load_scenario("small_20v5", **SMALL)
@@ -21,13 +32,9 @@ def test_autograd_gradient_matches_finite_differences(mode: str) -> None:
     x = guesses["shell r=3 arrive=4"][:, 2:] + np.random.default_rng(0).normal(size=obj.free_shape) * 0.3
     _, g, _ = obj.value_and_grad(x)
     assert np.abs(g).max() > 1e-6  # the defenders are in the fight: a real test
-    rng = np.random.default_rng(1)
     eps = 1e-5
-    for _ in range(3):
-        d = rng.normal(size=x.shape)
-        d /= np.linalg.norm(d)
-        fd = (obj.value(x + eps * d)[0] - obj.value(x - eps * d)[0]) / (2 * eps)
-        assert np.isclose(float((g * d).sum()), fd, rtol=2e-4, atol=1e-8), (float((g * d).sum()), fd)
+    for an, fd in _directional_checks(obj, x, g, eps):
+        assert np.isclose(an, fd, rtol=2e-4, atol=1e-8), (an, fd)
     # and single coordinates with the largest partial derivatives
     for idx in np.argsort(-np.abs(g).ravel())[:3]:
         e = np.zeros(x.size)
@@ -87,13 +94,7 @@ def test_log_hazard_gradient_is_exact_where_every_pair_is_beyond_the_old_cap() -
     j, g, info = obj.value_and_grad(x)
     assert np.isfinite(j) and info["log10_hazard"] < -100  # 1 - Q0 is 0 to the last bit: only logs see it
     assert np.abs(g).max() > 1.0  # the old objective's gradient here was exactly zero
-    rng = np.random.default_rng(1)
-    eps = 1e-6
-    for _ in range(3):
-        d = rng.normal(size=x.shape)
-        d /= np.linalg.norm(d)
-        fd = (obj.value(x + eps * d)[0] - obj.value(x - eps * d)[0]) / (2 * eps)
-        an = float((g * d).sum())
+    for an, fd in _directional_checks(obj, x, g, eps=1e-6):
         assert abs(an - fd) <= 1e-6 * abs(fd), (an, fd)
 
 
