@@ -32,13 +32,18 @@ def _interrupt(argv: list[str], ready, tmp_path: Path, timeout: float = 240.0) -
         # ignored, and Python then never raises KeyboardInterrupt, whatever the command does
         proc = subprocess.Popen([sys.executable, "-m", "train.cli", *argv], cwd=ROOT, stdout=fo, stderr=fe, env=env,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        t0 = time.monotonic()
-        while not ready() and proc.poll() is None and time.monotonic() - t0 < timeout:
-            time.sleep(0.2)
-        assert proc.poll() is None, f"finished before the interrupt: {err.read_text()[-2000:]}"
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        rc = proc.wait(timeout=120)
+        try:
+            t0 = time.monotonic()
+            while not ready() and proc.poll() is None and time.monotonic() - t0 < timeout:
+                time.sleep(0.2)
+            assert proc.poll() is None, f"finished before the interrupt: {err.read_text()[-2000:]}"
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGINT)
+            rc = proc.wait(timeout=120)
+        finally:  # never leave a long job running behind a failed test
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     return rc, out.read_text(), err.read_text()
 
 
