@@ -39,8 +39,14 @@ def test_black_death_concat_vec_envs_through_episode_ends():
 
 
 def test_sb3_ppo_learns_on_it():
+    import torch
     from stable_baselines3 import PPO
 
     venv = _venv()
-    PPO("MlpPolicy", venv, n_steps=32, batch_size=80, n_epochs=1, device="cpu").learn(2 * 32 * venv.num_envs)
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=80, n_epochs=1, device="cpu")
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(2 * 32 * venv.num_envs)
     venv.close()
+    # it trained through the wrapped env's episode ends: every timestep taken, the weights moved
+    assert model.num_timesteps >= 2 * 32 * venv.num_envs
+    assert any(not torch.equal(a, b.detach()) for a, b in zip(before, model.policy.parameters()))

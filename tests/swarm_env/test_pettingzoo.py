@@ -98,10 +98,11 @@ def test_full_episode_determinism(mode):
 
 
 def test_global_rngs_untouched(global_rngs_untouched):
-    with global_rngs_untouched():
+    with global_rngs_untouched():  # the context manager asserts the three global states are unchanged
         e = parallel_env(mode="P0", **SHORT)
-        _run(e, seed=0)
+        trace = _run(e, seed=0)
         e.reset()
+    assert len(trace) > 2  # episodes were really stepped inside the block
 
 
 # -- episode ends ------------------------------------------------------------------------------

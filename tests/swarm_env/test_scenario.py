@@ -140,14 +140,17 @@ def test_too_many_physics_steps_are_rejected():
 
 
 def test_bounds_are_inclusive_and_the_shipped_scenarios_valid():
-    for name in available_scenarios():
-        load_scenario(name)
+    names = available_scenarios()
+    assert {"small_20v5", "paper_50v50", "paper_100v25"} <= set(names)
+    for name in names:
+        assert load_scenario(name).name == name
     for field, (lo, hi) in BOUNDS.items():
         for v in (lo, hi):
             if field in ("t_final", "dt"):
                 continue  # bound together by whole steps, checked above
             fast = field in RATES[:2] and v == hi  # lambda = 1e6 needs dt <= 1e-6
-            load_scenario("small_20v5", **{field: v}, dt=1e-6 if fast else 0.05, t_final=1.0 if fast else 60.0)
+            sc = load_scenario("small_20v5", **{field: v}, dt=1e-6 if fast else 0.05, t_final=1.0 if fast else 60.0)
+            assert getattr(sc, field) == v, (field, v)  # the bound itself is accepted, as given
 
 
 def _extreme(lo: float, hi: float):

@@ -365,11 +365,12 @@ def test_reset_without_seed_starts_a_new_episode_and_reseeding_repeats():
 
 
 def test_seeding_leaves_global_generators_untouched(global_rngs_untouched):
-    with global_rngs_untouched():
+    with global_rngs_untouched():  # the context manager asserts the three global states are unchanged
         sim = Simulator(load_scenario("small_20v5", mode="P0", t_final=1.0), 4, seed=9)
-        sim.rollout(reset=True)
+        hist = sim.rollout(reset=True)
         sim.reset(seed=3)
         Simulator(load_scenario("small_20v5"), 2)  # seed=None draws OS entropy, not the global RNG
+    assert hist.hvu_q.shape[0] == sim.n_steps + 1  # a whole rollout (layouts and P0 draws) ran inside
 
 
 def test_partial_reset_touches_only_the_given_engagements():
