@@ -63,7 +63,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -316,12 +316,8 @@ class TrajectoryObjective:
         sim = Simulator(sc, batch_size=b, seed=0, dtype=dtype, device=state.attacker_pos.device)
         st = SimState(**{f.name: getattr(state, f.name).detach().to(dtype) if getattr(state, f.name).is_floating_point()
                          else getattr(state, f.name).detach() for f in fields(state)})
-        # P1 and P2 keep every alive flag true (Q says who is destroyed); P3 reads them as its own
-        if mode != "P3":
-            st = SimState(**{**{f.name: getattr(st, f.name) for f in fields(st)},
-                             "attacker_alive": torch.ones_like(st.attacker_alive),
-                             "defender_alive": torch.ones_like(st.defender_alive),
-                             "hvu_alive": torch.ones_like(st.hvu_alive)})
+        if mode != "P3":  # P3 reads the flags as its own threshold indicators
+            st = all_flags_alive(st)
         sim.set_state(st)
         obj = cls.__new__(cls)
         obj._setup(sim, st, order, w_attackers, w_defenders, objective, shared, window)
@@ -494,6 +490,16 @@ class TrajectoryObjective:
                                                                   dtype=self.dtype, mode=mode)
         with torch.no_grad():
             return self._run(torch.as_tensor(x, dtype=self.dtype), record=True, sim=sim)
+
+
+def all_flags_alive(state: SimState) -> SimState:
+    """``state`` with every alive flag true: how P1 and P2 read a measured (e.g. P0) state.
+
+    In P1 and P2 the alive flags stay true and Q says who is destroyed (Q = 0 gives c = e = 0);
+    a P0 state's flags are already its Q in {0, 1}.
+    """
+    return replace(state, attacker_alive=torch.ones_like(state.attacker_alive),
+                   defender_alive=torch.ones_like(state.defender_alive), hvu_alive=torch.ones_like(state.hvu_alive))
 
 
 def _check_mode(sc: Scenario, mode: str) -> Scenario:

@@ -47,7 +47,7 @@ from typing import Any
 import torch
 
 from agents.apg import APGController, save_apg_policy
-from agents.optimizer import log_hazard_objective, log_hazard_terms
+from agents.optimizer import all_flags_alive, log_hazard_objective, log_hazard_terms
 from swarm_env import Scenario, Simulator, initial_layout, load_scenario
 from swarm_env.physics import LOG_ZERO
 from swarm_env.rng import training_layout_seeds
@@ -145,9 +145,8 @@ def p0_branch(sim0: Simulator, sim: Simulator, ctrl: APGController, batches: APG
             sim0.rollout(ctrl, n_steps=k_s)
     st = sim0.state.detach()
     keep = ((st.hvu_q > 0) & st.attacker_alive.any(-1)).to(st.hvu_q.dtype)
-    # the deterministic modes read Q (the realised flags) and keep every alive flag true
-    st = replace(st, attacker_alive=torch.ones_like(st.attacker_alive), defender_alive=torch.ones_like(st.defender_alive),
-                 hvu_alive=torch.ones_like(st.hvu_alive), hvu_log_q=torch.zeros_like(st.hvu_log_q))
+    # the deterministic modes read Q (the realised flags); the HVU's log Q is counted from the branch
+    st = replace(all_flags_alive(st), hvu_log_q=torch.zeros_like(st.hvu_log_q))
     sim.set_state(st)
     ctrl.detach()
     return keep
