@@ -13,6 +13,10 @@ Rules (MODEL.md, "Objective"; the issue's episode rules):
 * Team reward of a decision: ``Q_0(after) - Q_0(before)`` (its undiscounted episode sum is
   ``-(1 - Q_0(t_f))``), plus ``shaping_attackers * (decrease of sum attacker Q)`` minus
   ``shaping_defenders * (decrease of sum defender Q)``. In P0 the Q are the alive flags.
+  ``reward="log_survival"`` (P1-P3) replaces the HVU's term by ``log Q_0(after) - log Q_0(before)``,
+  minus the HVU's hazard over the decision: its episode sum is ``log Q_0(t_f)``, the negative of
+  the optimisers' log H_0's argument, and it does not vanish where Q_0 is tiny (``Q_0`` itself
+  does: once the HVU is all but lost the default reward is ~0 whatever the defenders do).
 * Termination of a whole engagement: P0 when the HVU is destroyed or every attacker is; P3
   when every attacker has dropped below the threshold (nothing can change any more); never in
   P1 and P2. A single defender terminates when it is destroyed (P0) or drops (P3).
@@ -50,6 +54,7 @@ class EnvConfig:
     device: str = "cpu"
     dtype: torch.dtype = torch.float32
     compile: bool = False
+    reward: str = "survival"
 
     @property
     def mode(self) -> str:
@@ -69,13 +74,16 @@ class EnvConfig:
             "shaping_attackers": self.shaping_attackers,
             "shaping_defenders": self.shaping_defenders,
             "max_cycles": self.max_cycles,
+            "reward": self.reward,
         }
 
 
 ENV_OPTIONS = (
     "scenario", "mode", "action_repeat", "k_attackers", "k_defenders", "shaping_attackers",
-    "shaping_defenders", "max_cycles", "obs_clip", "device", "dtype", "compile",
+    "shaping_defenders", "max_cycles", "obs_clip", "device", "dtype", "compile", "reward",
 )
+REWARDS = ("survival", "log_survival")
+
 
 
 def make_config(
@@ -91,6 +99,7 @@ def make_config(
     device: str = "cpu",
     dtype: torch.dtype = torch.float32,
     compile: bool = False,
+    reward: str = "survival",
     **overrides: Any,
 ) -> EnvConfig:
     """Resolve the keyword arguments every face accepts.
@@ -111,6 +120,8 @@ def make_config(
             compiled, the same results to float rounding;
             the first decision compiles (tens of seconds on CPU). Default False (eager). Falls
             back to eager with a warning when compilation fails or ``SWARM_NO_COMPILE`` is set.
+        reward: "survival" (the HVU's term is the change of Q_0, default) or "log_survival"
+            (the change of log Q_0: minus the hazard, P1-P3 only; module docstring).
         **overrides: any :class:`Scenario` field (``t_final=5``, ``n_attackers=10``, ...).
 
     Raises:
@@ -140,9 +151,14 @@ def make_config(
             raise ValueError(f"{name} must be a finite number, got {w!r}")
     if not isinstance(compile, bool):
         raise ValueError(f"compile must be True or False, got {compile!r}")
+    if reward not in REWARDS:
+        raise ValueError(f"reward must be one of {', '.join(map(repr, REWARDS))}, got {reward!r}")
+    if reward == "log_survival" and sc.mode == "P0":
+        raise ValueError("reward='log_survival' needs a deterministic mode (P1, P2, P3): in P0 Q_0 is the HVU's "
+                         "alive flag and log Q_0 jumps to -inf when it is destroyed; use reward='survival' in P0")
     obs = ObservationSpec.from_scenario(sc, k_attackers=k_attackers, k_defenders=k_defenders, clip=obs_clip)
     return EnvConfig(sc, action_repeat, obs, float(shaping_attackers), float(shaping_defenders), max_cycles,
-                     str(device), dtype, bool(compile))
+                     str(device), dtype, bool(compile), reward)
 
 
 SUMMARY_FIELDS = ("hvu_q", "hvu_alive", "attackers_alive", "defenders_alive", "attackers_q_sum", "defenders_q_sum", "t")
@@ -189,8 +205,12 @@ def _terminal(mode: str, st: SimState) -> torch.Tensor:
     return torch.zeros_like(st.hvu_alive)
 
 
-def _reward(before: SimState, after: SimState, shaping_attackers: float, shaping_defenders: float) -> torch.Tensor:
-    r = after.hvu_q.double() - before.hvu_q.double()
+def _reward(before: SimState, after: SimState, shaping_attackers: float, shaping_defenders: float,
+            kind: str = "survival") -> torch.Tensor:
+    if kind == "log_survival":
+        r = after.hvu_log_q.double() - before.hvu_log_q.double()
+    else:
+        r = after.hvu_q.double() - before.hvu_q.double()
     if shaping_attackers:
         r = r + shaping_attackers * (before.attacker_q.double().sum(-1) - after.attacker_q.double().sum(-1))
     if shaping_defenders:
@@ -214,6 +234,7 @@ class Readout:
     shaping_defenders: float
     obs: ObservationSpec
     view: str = "defenders"
+    reward: str = "survival"
 
     def observe(self, st: SimState) -> torch.Tensor:
         if self.view == "defenders":
@@ -224,7 +245,7 @@ class Readout:
 
     def __call__(self, before: SimState, after: SimState) -> tuple[torch.Tensor, ...]:
         return (
-            _reward(before, after, self.shaping_attackers, self.shaping_defenders),
+            _reward(before, after, self.shaping_attackers, self.shaping_defenders, self.reward),
             _terminal(self.mode, after),
             _active(self.mode, after),
             summary(after),
@@ -296,7 +317,8 @@ class EngagementCore:
             if view not in ("defenders", "global", "none"):
                 raise ValueError(f"view must be 'defenders', 'global' or 'none', got {view!r}")
             cfg = self.config
-            r = self._readouts[view] = Readout(self.mode, cfg.shaping_attackers, cfg.shaping_defenders, cfg.obs, view)
+            r = self._readouts[view] = Readout(self.mode, cfg.shaping_attackers, cfg.shaping_defenders, cfg.obs, view,
+                                                   cfg.reward)
         return r
 
     def reset(self, seed: int | Sequence[int] | None = None, env_ids: torch.Tensor | None = None) -> SimState:

@@ -256,6 +256,26 @@ def test_shaping_weights():
     assert extra != 0
 
 
+def test_log_survival_reward_sums_to_log_q0():
+    """reward='log_survival': the episode's rewards sum to log Q_0(t_f), which stays informative where
+    Q_0 itself (the default reward's sum is Q_0(t_f) - 1) has all but vanished."""
+    e = parallel_env(mode="P2", reward="log_survival", **FIGHT)
+    trace = _run(e, seed=2)
+    total = sum(next(iter(x[1].values())) for x in trace[1:])
+    log_q0 = float(e.simulator.state.hvu_log_q[0])
+    assert total == pytest.approx(log_q0, rel=1e-9, abs=1e-9)
+    assert log_q0 < -0.1  # the fight happened: the HVU took real damage
+    default = _run(parallel_env(mode="P2", **FIGHT), seed=2)
+    assert sum(next(iter(x[1].values())) for x in default[1:]) == pytest.approx(math.expm1(log_q0), abs=1e-5)
+
+
+def test_log_survival_reward_refused_where_undefined():
+    with pytest.raises(ValueError, match="reward='log_survival' needs a deterministic mode"):
+        parallel_env(mode="P0", reward="log_survival")
+    with pytest.raises(ValueError, match="reward must be one of 'survival', 'log_survival'"):
+        parallel_env(mode="P2", reward="hazard")
+
+
 def test_observations_inside_spaces_whole_episodes():
     for mode in ("P0", "P1", "P2", "P3"):
         e = parallel_env(mode=mode, **FIGHT)
