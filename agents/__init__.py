@@ -30,7 +30,7 @@ register_name("random", lambda scenario: RandomController())  # uniform random a
 @register_resolver
 def _trained_policy(spec: str, scenario):
     """A ``swarm train`` run folder, or its ``policy.pt`` (or ``model.zip``: read as its sibling policy.pt);
-    an ``algo: apg`` run gives an :class:`~agents.apg.APGController`."""
+    an ``algo: apg`` or ``algo: dagger`` run gives an :class:`~agents.apg.APGController`."""
     import yaml
 
     from .policy import PolicyController, is_run_folder
@@ -39,7 +39,7 @@ def _trained_policy(spec: str, scenario):
     if not p.exists() or not (p.suffix in (".zip", ".pt") or p.is_dir()) or not is_run_folder(p):
         return None
     raw = yaml.safe_load(((p.parent if p.is_file() else p) / "config.yaml").read_text())
-    if isinstance(raw, dict) and isinstance(raw.get("train"), dict) and raw["train"].get("algo") == "apg":
+    if isinstance(raw, dict) and isinstance(raw.get("train"), dict) and raw["train"].get("algo") in ("apg", "dagger"):
         from .apg import APGController
 
         return APGController.load(p)

@@ -99,17 +99,17 @@ class APGController:
     # -- construction from a run -----------------------------------------------------------------
     @classmethod
     def load(cls, path: str | Path, best: bool = True, name: str | None = None) -> APGController:
-        """From an ``algo: apg`` run folder (or its ``policy.pt`` / ``best_policy.pt``)."""
+        """From an ``algo: apg`` or ``algo: dagger`` run folder (or its ``policy.pt`` / ``best_policy.pt``)."""
         from .policy import read_run_config
 
         p, folder, cfg = read_run_config(path)
-        if cfg.algo != "apg":
-            raise ValueError(f"{folder}: a {cfg.algo} run, not an apg one")
+        if cfg.algo not in ("apg", "dagger"):
+            raise ValueError(f"{folder}: a {cfg.algo} run, not an apg or dagger one")
         if p.is_file():
             file = p
         else:
             file = folder / ("best_policy.pt" if best and (folder / "best_policy.pt").exists() else "policy.pt")
-        return cls.from_config(cfg, load_apg_policy(file, cfg), name=name or "apg")
+        return cls.from_config(cfg, load_apg_policy(file, cfg), name=name or cfg.algo)
 
     @classmethod
     def from_config(cls, cfg: Any, policy: FeedbackPolicy | None = None, name: str = "apg") -> APGController:

@@ -49,7 +49,7 @@ import torch
 from agents.apg import APGController, save_apg_policy
 from agents.optimizer import all_flags_alive, log_hazard_objective, log_hazard_terms
 from swarm_env import Scenario, Simulator, initial_layout, load_scenario
-from swarm_env.physics import LOG_ZERO
+from swarm_env.physics import LOG_ZERO, log1mexp_of_log
 from swarm_env.rng import training_layout_seeds
 
 from .config import TrainConfig
@@ -64,9 +64,17 @@ from .training import (
     read_state_file,
 )
 
-__all__ = ["APGBatches", "apg_loss", "train_apg"]
+__all__ = ["APGBatches", "FeedbackTrainer", "apg_loss", "batch_loss", "layout_cycle", "train_apg", "train_feedback"]
 
 STATE_FORMAT = "swarm-engage apg training state v1"
+
+
+def layout_cycle(nominal: int, pool: list[int], size: int, include_nominal: bool, iteration: int) -> list[int]:
+    """The ``size`` attacker-layout seeds of ``iteration``: ``nominal`` first (``include_nominal``), then
+    the next ones of ``pool``, cycled through in order (a pure function of the iteration: resumable)."""
+    k = size - 1 if include_nominal else size
+    drawn = [pool[(iteration * k + j) % len(pool)] for j in range(k)]
+    return [nominal, *drawn] if include_nominal else drawn
 
 
 class APGBatches:
@@ -82,10 +90,7 @@ class APGBatches:
         self._att = {s: initial_layout(scenario, s, dtype=dtype)[0] for s in [self.layout_seed, *self.pool]}
 
     def seeds(self, iteration: int) -> list[int]:
-        k = self.size - 1 if self.nominal else self.size
-        start = iteration * k
-        drawn = [self.pool[(start + j) % len(self.pool)] for j in range(k)]
-        return [self.layout_seed, *drawn] if self.nominal else drawn
+        return layout_cycle(self.layout_seed, self.pool, self.size, self.nominal, iteration)
 
     def attackers(self, iteration: int) -> torch.Tensor:
         return torch.stack([self._att[s] for s in self.seeds(iteration)])
@@ -120,6 +125,30 @@ def apg_loss(sim: Simulator, ctrl: APGController, window: int | None, w_attacker
     terms = log_hazard_terms(torch.logsumexp(torch.stack(log_h0), 0), torch.logsumexp(torch.stack(log_att), 0),
                              log_q_att0, lost)
     return log_hazard_objective(terms, w_attackers, w_defenders), terms
+
+
+def batch_loss(j: torch.Tensor, terms: dict[str, torch.Tensor], keep: torch.Tensor | None, aggregate: str,
+               w_attackers: float, w_defenders: float) -> torch.Tensor:
+    """The scalar loss of a batch from its (B,) J and terms; ``keep`` (B,) 0/1 masks engagements out.
+
+    ``"mean_log"``: the mean of the kept engagements' J. ``"log_mean"``: ``log mean_b (1 -
+    exp(-H_0,b)) - w_att log mean_b D_b + w_def mean_b lost_b`` over the kept engagements, in log
+    space (:func:`swarm_env.physics.log1mexp_of_log`): the gradient weights each engagement by its
+    share of the batch's expected HVU losses (and kills), so engagements already safe, or already
+    lost, do not pull the policy as hard as those in the balance.
+    """
+    if keep is None:
+        keep = torch.ones_like(j)
+    n = keep.sum().clamp(min=1.0)
+    if aggregate == "mean_log":
+        return (j * keep).sum() / n
+    if aggregate != "log_mean":
+        raise ValueError(f"apg.aggregate must be 'mean_log' or 'log_mean', got {aggregate!r}")
+    on = keep > 0
+    log_n = n.log()
+    log_loss = torch.logsumexp(torch.where(on, log1mexp_of_log(terms["log_h0"]), LOG_ZERO), 0) - log_n
+    log_kills = torch.logsumexp(torch.where(on, terms["log_d"], LOG_ZERO), 0) - log_n
+    return log_loss - w_attackers * log_kills + w_defenders * (terms["lost"] * keep).sum() / n
 
 
 def p0_branch(sim0: Simulator, sim: Simulator, ctrl: APGController, batches: APGBatches, cfg: TrainConfig,
@@ -158,34 +187,112 @@ def _lr(cfg: TrainConfig, it: int) -> float:
     return lo + 0.5 * (a.lr - lo) * (1.0 + math.cos(math.pi * it / max(1, a.iterations)))
 
 
-def _load_state(path: Path, ctrl: APGController, opt: torch.optim.Optimizer) -> dict[str, Any]:
-    data = read_state_file(path, STATE_FORMAT, "an apg training state")
-    try:
-        ctrl.policy.load_state_dict(data["policy"])
-        opt.load_state_dict(data["optimizer"])
-    except (KeyError, RuntimeError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot load the checkpoint (it does not match config.yaml: "
-                         f"{str(exc).splitlines()[0]})") from None
-    return data
+class FeedbackTrainer:
+    """What differs between the trainers of a feedback policy (APG, DAgger); :func:`train_feedback`
+    runs the rest (run folder, progress bar, TensorBoard, checkpoints, ``--resume``, the periodic P0
+    evaluation with the best kept, ``results.json``).
+
+    Subclasses set ``algo``, ``state_format``, ``ctrl`` (the :class:`APGController` trained) and
+    implement :meth:`step`, :meth:`state` and :meth:`load`; the run's length is the config's
+    (``apg.iterations``, ``dagger.rounds``).
+    """
+
+    algo: str
+    state_format: str
+    ctrl: APGController
+
+    def step(self, it: int) -> tuple[dict[str, float], dict[str, str], float]:
+        """Iteration ``it``: (TensorBoard scalars, progress-bar postfix, engagement-seconds simulated)."""
+        raise NotImplementedError
+
+    def state(self) -> dict[str, Any]:
+        """The trainer's own checkpoint content beyond the policy (tensors and plain values)."""
+        raise NotImplementedError
+
+    def load(self, data: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+
+class _APG(FeedbackTrainer):
+    algo, state_format = "apg", STATE_FORMAT
+
+    def __init__(self, cfg: TrainConfig, scenario: Scenario) -> None:
+        a = self.a = cfg.apg
+        self.cfg = cfg
+        self.sc_train = scenario.replace(mode=a.mode)
+        self.batches = APGBatches(cfg, self.sc_train)
+        self.ctrl = APGController.from_config(cfg)
+        self.opt = torch.optim.Adam(self.ctrl.policy.parameters(), lr=a.lr)
+        self.sim = Simulator(self.sc_train, batch_size=a.layouts, seed=cfg.seed)
+        self.sim0 = Simulator(scenario.replace(mode="P0"), batch_size=a.layouts, seed=cfg.seed) if a.branch_p0 else None
+
+    def state(self) -> dict[str, Any]:
+        return {"optimizer": self.opt.state_dict()}
+
+    def load(self, data: dict[str, Any]) -> None:
+        self.opt.load_state_dict(data["optimizer"])
+
+    def step(self, it: int) -> tuple[dict[str, float], dict[str, str], float]:
+        a, ctrl, sim, opt = self.a, self.ctrl, self.sim, self.opt
+        for g in opt.param_groups:
+            g["lr"] = _lr(self.cfg, it)
+        if self.sim0 is None:
+            sim.reset(attacker_pos=self.batches.attackers(it), defender_pos=self.batches.defenders)
+            ctrl.reset(sim)
+            keep = None
+            j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders)
+        else:
+            keep = p0_branch(self.sim0, sim, ctrl, self.batches, self.cfg, it)
+            j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders, n_max=a.branch_window)
+        loss = batch_loss(j, terms, keep, a.aggregate, a.w_attackers, a.w_defenders)
+        opt.zero_grad()
+        loss.backward()
+        if not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in ctrl.policy.parameters()):
+            raise FloatingPointError(f"iteration {it}: non-finite gradient (lower apg.lr or set apg.window)")
+        gnorm = float(torch.nn.utils.clip_grad_norm_(ctrl.policy.parameters(), a.grad_clip))
+        opt.step()
+        eng_s = a.layouts * int(sim.state.step.max()) * sim.dt  # P0 to the branch point, then the window
+        with torch.no_grad():
+            lh = terms["log_h0"].detach().double()
+            one_minus_q0 = float(-torch.expm1(-lh.exp()).mean())
+            scalars = {"train/J": float(loss), "train/log10_hazard": float(lh.mean()) / math.log(10.0),
+                       "train/one_minus_q0": one_minus_q0, "train/attackers_destroyed": float(terms["log_d"].exp().mean()),
+                       "train/grad_norm": gnorm, "train/lr": opt.param_groups[0]["lr"]}
+        return scalars, {"J": f"{scalars['train/J']:.4g}", "one_minus_q0": f"{one_minus_q0:.3g}"}, eng_s
 
 
 def train_apg(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
     """Train per ``cfg`` (``algo: apg``) into the (locked) run folder ``run``; see the module docstring."""
+    scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+    return train_feedback(cfg, run, resume, argv, progress, lambda: _APG(cfg, scenario))
+
+
+def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool,
+                   make_trainer: Any) -> dict[str, Any]:
+    """The loop every trainer of a feedback policy shares (:class:`FeedbackTrainer`): ``make_trainer()``
+    builds the trainer once the run folder is open."""
     from torch.utils.tensorboard import SummaryWriter
     from tqdm.auto import tqdm
 
-    a = cfg.apg
-    ckpt, resumed_at, done = open_run(cfg, run, resume, argv, a.iterations, "iterations", "apg.iterations")
+    algo = cfg.algo
+    total = cfg.apg.iterations if algo == "apg" else cfg.dagger.rounds
+    key = "apg.iterations" if algo == "apg" else "dagger.rounds"
+    ckpt, resumed_at, done = open_run(cfg, run, resume, argv, total, "iterations" if algo == "apg" else "rounds", key)
     if done is not None:
         return done
     scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
-    sc_train = scenario.replace(mode=a.mode)
-    batches = APGBatches(cfg, sc_train)
-    ctrl = APGController.from_config(cfg)
-    opt = torch.optim.Adam(ctrl.policy.parameters(), lr=a.lr)
+    tr: FeedbackTrainer = make_trainer()
+    ctrl = tr.ctrl
     start, elapsed0, eng_s = 0, 0.0, 0.0
     if ckpt is not None:
-        data = _load_state(run / "checkpoints" / ckpt["state"], ctrl, opt)
+        path = run / "checkpoints" / ckpt["state"]
+        data = read_state_file(path, tr.state_format, f"an {algo} training state")
+        try:
+            ctrl.policy.load_state_dict(data["policy"])
+            tr.load(data)
+        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: cannot load the checkpoint (it does not match config.yaml: "
+                             f"{str(exc).splitlines()[0]})") from None
         start, elapsed0, eng_s = int(data["iteration"]), float(data["elapsed"]), float(data["engagement_seconds"])
         print(f"resuming {run} from {ckpt['state']} at iteration {start}")
     evals = EvalLog(run, resumed_at)
@@ -201,8 +308,8 @@ def train_apg(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
         return elapsed0 + time.perf_counter() - t0
 
     def save_checkpoint(it: int) -> None:
-        state = {"format": STATE_FORMAT, "iteration": it, "policy": save_apg_policy(ctrl.policy)["state_dict"],
-                 "optimizer": opt.state_dict(), "elapsed": elapsed(), "engagement_seconds": eng_s}
+        state = {"format": tr.state_format, "iteration": it, "policy": save_apg_policy(ctrl.policy)["state_dict"],
+                 **tr.state(), "elapsed": elapsed(), "engagement_seconds": eng_s}
         checkpointer.write(it, lambda path: atomic_write_bytes(path, _torch_bytes(state)))
 
     def evaluate(it: int, final: bool = False) -> dict[str, Any]:
@@ -213,54 +320,31 @@ def train_apg(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
                                                                       _torch_bytes(save_apg_policy(ctrl.policy))),
                             lambda tag, v: writer.add_scalar(tag, v, it), train_wall_s=elapsed(), engagement_seconds=eng_s)
 
-    sim = Simulator(sc_train, batch_size=a.layouts, seed=cfg.seed)
-    sim0 = Simulator(scenario.replace(mode="P0"), batch_size=a.layouts, seed=cfg.seed) if a.branch_p0 else None
-    bar = tqdm(total=a.iterations, initial=start, desc="train apg", unit="it", disable=not progress, dynamic_ncols=True)
+    unit = "it" if algo == "apg" else "round"
+    bar = tqdm(total=total, initial=start, desc=f"train {algo}", unit=unit, disable=not progress, dynamic_ncols=True)
     try:
-        for it in range(start, a.iterations):
-            for g in opt.param_groups:
-                g["lr"] = _lr(cfg, it)
-            if sim0 is None:
-                sim.reset(attacker_pos=batches.attackers(it), defender_pos=batches.defenders)
-                ctrl.reset(sim)
-                j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders)
-                loss = j.mean()
-            else:
-                keep = p0_branch(sim0, sim, ctrl, batches, cfg, it)
-                j, terms = apg_loss(sim, ctrl, a.window, a.w_attackers, a.w_defenders, n_max=a.branch_window)
-                loss = (j * keep).sum() / keep.sum().clamp(min=1.0)
-            opt.zero_grad()
-            loss.backward()
-            if not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in ctrl.policy.parameters()):
-                raise FloatingPointError(f"iteration {it}: non-finite gradient (lower apg.lr or set apg.window)")
-            gnorm = float(torch.nn.utils.clip_grad_norm_(ctrl.policy.parameters(), a.grad_clip))
-            opt.step()
-            eng_s += a.layouts * sc_train.t_final
+        for it in range(start, total):
+            scalars, postfix, sim_s = tr.step(it)
+            eng_s += sim_s
             n = it + 1
-            with torch.no_grad():
-                lh = terms["log_h0"].detach().double()
-                one_minus_q0 = float(-torch.expm1(-lh.exp()).mean())
-                scalars = {"train/J": float(loss), "train/log10_hazard": float(lh.mean()) / math.log(10.0),
-                           "train/one_minus_q0": one_minus_q0, "train/attackers_destroyed": float(terms["log_d"].exp().mean()),
-                           "train/grad_norm": gnorm, "train/lr": opt.param_groups[0]["lr"],
-                           "train/engagement_seconds": eng_s}
+            scalars["train/engagement_seconds"] = eng_s
             for tag, v in scalars.items():
                 writer.add_scalar(tag, v, n)
-            bar.set_postfix(J=f"{scalars['train/J']:.4g}", one_minus_q0=f"{one_minus_q0:.3g}")
+            bar.set_postfix(**postfix)
             bar.update(1)
-            if cfg.eval.freq and n % cfg.eval.freq == 0 and n < a.iterations:
+            if cfg.eval.freq and n % cfg.eval.freq == 0 and n < total:
                 evaluate(n)
             if cfg.checkpoint.freq and n % cfg.checkpoint.freq == 0:
                 save_checkpoint(n)
         bar.close()
-        n = a.iterations
+        n = total
         if checkpointer.saved_at != n:
             save_checkpoint(n)
         atomic_write_bytes(run / "policy.pt", _torch_bytes(save_apg_policy(ctrl.policy)))
         final = evals.final_at(n) or evaluate(n, final=True)
         if not (run / "best_policy.pt").exists():
             shutil.copy(run / "policy.pt", run / "best_policy.pt")
-        result = {"name": cfg.name, "algo": "apg", "layout": cfg.layout, "scenario": cfg.scenario, "timesteps": n,
+        result = {"name": cfg.name, "algo": algo, "layout": cfg.layout, "scenario": cfg.scenario, "timesteps": n,
                   "iterations": n, "engagement_seconds": eng_s, "wall_s": elapsed(),
                   "wall_s_this_session": time.perf_counter() - t0, "final_eval": final,
                   "best_eval_hvu_survival": evals.best, "resumed_from": ckpt["timesteps"] if ckpt else None}

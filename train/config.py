@@ -80,6 +80,8 @@ class EnvSection(_Strict):
     k_defenders: NonNegInt = 4
     shaping_attackers: NonNeg = 0.0
     shaping_defenders: NonNeg = 0.0
+    # the HVU's reward term: "survival" (change of Q_0) or "log_survival" (change of log Q_0, P1-P3)
+    reward: Literal["survival", "log_survival"] = "survival"
     max_cycles: PosInt | None = None
     obs_clip: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 10.0
     # fixed layouts (a policy tied to one deployment, e.g. a residual on a plan): every engagement
@@ -173,6 +175,47 @@ class APGSection(_Strict):
     # t = 0 never shows it (there the best open-loop plan is already optimal).
     branch_p0: bool = False
     branch_window: PosInt | None = 400
+    # how the batch's engagements (layouts, P0 branch points) are combined into the loss:
+    # "mean_log": the mean of each engagement's J (every engagement's hazard counts in relative
+    # terms: one already safe counts as much as one in danger); "log_mean": log of the batch-mean
+    # HVU loss probability 1 - exp(-H_0) minus w_att log of the batch-mean attackers destroyed
+    # (the batch's estimate of what P0 measures: engagements in danger dominate the gradient)
+    aggregate: Literal["mean_log", "log_mean"] = "mean_log"
+
+
+class DaggerSection(_Strict):
+    """Distillation of a model-based teacher into the feedback policy by DAgger (``algo: dagger``,
+    :mod:`train.dagger`; Ross, Gordon & Bagnell, AISTATS 2011).
+
+    Each round rolls ``runs`` engagements out in ``mode`` (P0 by default: the losses feedback must
+    answer) on ``layouts`` attacker layouts (the nominal one and the next ones of a pool of
+    ``layout_pool`` training layouts), with the teacher (a controller spec, e.g. ``mpc:PLAN``)
+    acting in the first ``teacher_rounds`` rounds and the student afterwards, the teacher running
+    beside it and labelling every decision the student meets; the student is then fitted to all
+    the labels gathered so far (``epochs`` passes, Adam at ``lr``). For ``algo: dagger``,
+    ``eval.freq`` and ``checkpoint.freq`` count rounds.
+    """
+
+    teacher: str
+    rounds: PosInt = 4
+    runs: PosInt = 200  # engagements per round (one batch), split evenly over the layouts
+    layouts: PosInt = 1
+    layout_pool: PosInt = 64
+    include_nominal: bool = True
+    teacher_rounds: PosInt = 1
+    mode: Literal["P0", "P1", "P2", "P3"] = "P0"
+    epochs: PosInt = 15
+    batch_size: PosInt = 1024
+    lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
+
+    @model_validator(mode="after")
+    def _check(self) -> DaggerSection:
+        if self.runs % self.layouts:
+            raise ValueError(f"dagger.runs ({self.runs}) must be a multiple of dagger.layouts ({self.layouts}): "
+                             "every layout gets the same number of engagements")
+        if not self.teacher.strip():
+            raise ValueError("dagger.teacher: give the teacher's controller spec, e.g. 'mpc:runs/opt_small'")
+        return self
 
 
 class CheckpointSection(_Strict):
@@ -185,7 +228,7 @@ class TrainConfig(_Strict):
     scenario: str = "small_20v5"
     scenario_overrides: dict[str, Any] = {}
     layout: Literal["shared", "centralised"] = "shared"
-    algo: Literal["ppo", "sac", "td3", "apg"] = "ppo"
+    algo: Literal["ppo", "sac", "td3", "apg", "dagger"] = "ppo"
     algo_kwargs: dict[str, Any] = {}
     policy: PolicySection = PolicySection()
     env: EnvSection = EnvSection()
@@ -197,6 +240,7 @@ class TrainConfig(_Strict):
     checkpoint: CheckpointSection = CheckpointSection()
     pretrain: PretrainSection | None = None
     apg: APGSection = APGSection()
+    dagger: DaggerSection | None = None
     device: str = "cpu"
     torch_threads: PosInt | None = None
 
@@ -213,12 +257,17 @@ class TrainConfig(_Strict):
             load_scenario(self.scenario, **self.scenario_overrides)
         except ScenarioError as exc:
             raise ValueError(f"scenario / scenario_overrides: {exc}") from None
-        if self.algo == "apg":
+        if self.algo in ("apg", "dagger"):
             bad = [k for k, v in (("algo_kwargs", self.algo_kwargs), ("pretrain", self.pretrain)) if v]
             if bad or self.layout != "shared":
-                raise ValueError("algo apg trains one policy shared by the defenders (layout: shared) with the apg: "
-                                 f"section's settings; remove {bad or ['layout']}")
+                raise ValueError(f"algo {self.algo} trains one policy shared by the defenders (layout: shared) with "
+                                 f"the {self.algo}: section's settings; remove {bad or ['layout']}")
+            if self.algo == "dagger" and self.dagger is None:
+                raise ValueError("algo dagger needs a dagger: section with its teacher, e.g. "
+                                 "dagger: {teacher: 'mpc:runs/opt_small'}")
             return self
+        if self.dagger is not None:
+            raise ValueError(f"dagger: is the section of algo dagger, not of algo {self.algo}; remove it or set algo: dagger")
         cls = algo_class(self.algo)
         managed = sorted(set(self.algo_kwargs) & _MANAGED)
         if managed:
@@ -254,8 +303,8 @@ _MANAGED = {"policy", "env", "seed", "verbose", "tensorboard_log", "policy_kwarg
 def algo_class(name: str):
     from stable_baselines3 import PPO, SAC, TD3
 
-    if name == "apg":
-        raise ValueError("algo apg is the project's own trainer (train.apg), not an SB3 class")
+    if name in ("apg", "dagger"):
+        raise ValueError(f"algo {name} is the project's own trainer (train.{name}), not an SB3 class")
     return {"ppo": PPO, "sac": SAC, "td3": TD3}[name]
 
 

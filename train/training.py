@@ -542,10 +542,14 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list
     if resume and not (run / "config.yaml").exists():
         raise FileNotFoundError(f"--resume {run}: not a training run folder (no config.yaml)")
     with lock_run_dir(run, "training run", ".train.lock"):
-        if cfg.algo == "apg":  # the project's own trainer, same run folder (train.apg)
+        if cfg.algo == "apg":  # the project's own trainers, same run folder (train.apg)
             from .apg import train_apg
 
             return train_apg(cfg, run, resume, argv, progress)
+        if cfg.algo == "dagger":
+            from .dagger import train_dagger
+
+            return train_dagger(cfg, run, resume, argv, progress)
         return _train(cfg, run, resume, argv, progress)
 
 

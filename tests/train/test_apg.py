@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +15,8 @@ from train.apg import APGBatches, apg_loss
 from train.config import ConfigError, TrainConfig, load_train_config
 from train.evaluation import evaluate_controller
 from train.training import train
+
+from ._resume import assert_kill9_resume_equals_uninterrupted
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = dict(name="apg_tiny", scenario="small_20v5", scenario_overrides=dict(t_final=8.0, attacker_distance=12.0),
@@ -79,32 +76,7 @@ def test_apg_batches_come_from_training_layouts_and_cycle() -> None:
 
 
 def test_apg_resume_after_kill_9_equals_an_uninterrupted_run(tmp_path) -> None:
-    cfg_file = tmp_path / "tiny.yaml"
-    import yaml
-
-    cfg_file.write_text(yaml.safe_dump(TINY))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "train", "train", "--config", str(cfg_file), "--no-progress"]
-    subprocess.run([*cmd, "--out", str(tmp_path / "full")], check=True, cwd=ROOT, env=env, capture_output=True)
-    run = tmp_path / "killed"
-    proc = subprocess.Popen([*cmd, "--out", str(run)], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    index = run / "checkpoints" / "checkpoint.json"
-    t0 = time.time()
-    while time.time() - t0 < 120:
-        if index.exists() and json.loads(index.read_text())["timesteps"] >= 2:
-            break
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert not (run / "results.json").exists(), "the run finished before the kill"
-    subprocess.run([sys.executable, "-m", "train", "train", "--resume", str(run), "--no-progress"], check=True,
-                   cwd=ROOT, env=env, capture_output=True)
-    a, b = _state(tmp_path / "full" / "policy.pt"), _state(run / "policy.pt")
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    ha = json.loads((tmp_path / "full" / "eval_history.json").read_text())
-    hb = json.loads((run / "eval_history.json").read_text())
-    assert [h["hvu_survival"] for h in ha] == [h["hvu_survival"] for h in hb]
+    assert_kill9_resume_equals_uninterrupted(tmp_path, TINY)
 
 
 def test_apg_config_schema() -> None:
@@ -118,3 +90,27 @@ def test_apg_config_schema() -> None:
         load_train_config({**TINY, "apg": {"batch": 3}})
     with pytest.raises(ConfigError, match=r"attacker_layouts needs env\.layout_seed"):
         load_train_config({**TINY, "env": {"attacker_layouts": 3}})
+
+
+def test_batch_loss_log_mean_is_the_log_of_the_batch_mean_loss_probability() -> None:
+    """aggregate='log_mean': log mean(1 - e^-H) - w log mean D + w_def mean lost over the kept
+    engagements; its gradient weights each engagement by its share of the expected losses."""
+    from train.apg import batch_loss
+
+    log_h = torch.tensor([1e-12, 0.3, 2.0, 5.0], dtype=torch.float64).log().requires_grad_(True)
+    h = log_h.exp()
+    d = torch.tensor([3.0, 5.0, 7.0, 11.0], dtype=torch.float64)
+    lost = torch.tensor([0.5, 1.0, 1.5, 2.0], dtype=torch.float64)
+    terms = dict(log_h0=log_h, log_d=d.log(), lost=lost)
+    keep = torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64)
+    j = terms["log_h0"] - terms["log_d"]
+    got = batch_loss(j, terms, keep, "log_mean", 1.0, 0.5)
+    on = slice(0, 3)
+    want = torch.log((1 - torch.exp(-h[on])).mean()) - torch.log(d[on].mean()) + 0.5 * lost[on].mean()
+    assert float(got) == pytest.approx(float(want), rel=1e-12)
+    (g,) = torch.autograd.grad(got, log_h)  # per relative change of each hazard (mean_log: 1/3 each)
+    assert g[3] == 0 and 0 < g[0] < 1e-9 < g[1]  # the safe engagement pulls ~nothing, the one in the balance does
+    mean_log = batch_loss(j, terms, keep, "mean_log", 1.0, 0.0)
+    assert float(mean_log) == pytest.approx(float(j[on].mean()), rel=1e-12)
+    with pytest.raises(ValueError, match="aggregate"):
+        batch_loss(j, terms, keep, "median", 1.0, 0.0)
