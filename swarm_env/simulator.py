@@ -44,6 +44,7 @@ from dataclasses import dataclass, fields, replace
 
 import torch
 
+from . import compiled as compiled_mod
 from . import physics, rng
 from .neighbors import NeighborLists
 from .physics import Evaluation, Params, evaluate, resolve_interaction, saturate
@@ -810,23 +811,29 @@ def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Te
             _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
             return None
     else:
+        missing = compiled_mod.missing_compiler(sim.device)
+        if missing is not None:  # fall back at once, not after tracing the decision twice
+            _decision_fallback(missing)
+            return None
         # inductor's C++ wrapper (no Python per kernel launch: the point at small batches) for
         # inference; its default Python wrapper where gradients are needed or the C++ one fails
         t0 = time.perf_counter()
         tries = ([{"cpp_wrapper": True}] if not grad and sim.device.type == "cpu" else []) + [None]
-        for i, options in enumerate(tries):
-            fn = torch.compile(_decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers, sim.n_defenders, n,
-                                                  readout),
-                               fullgraph=True, dynamic=False, options=options)
-            try:
-                out = fn(*args)
-                break
-            except Exception as exc:  # any tracing or backend failure: the next try, at last eager
-                if i + 1 < len(tries):
-                    continue
-                msg = str(exc).splitlines()[0] if str(exc) else ""
-                _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
-                return None
+        what = f"the decision step ({n} physics steps, batch {sim.batch_size}, {sim.mode})"
+        with compiled_mod.cache_scope(), compiled_mod.slow_compile_notice(what):
+            for i, options in enumerate(tries):
+                fn = torch.compile(_decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers,
+                                                      sim.n_defenders, n, readout),
+                                   fullgraph=True, dynamic=False, options=options)
+                try:
+                    out = fn(*args)
+                    break
+                except Exception as exc:  # any tracing or backend failure: the next try, at last eager
+                    if i + 1 < len(tries):
+                        continue
+                    msg = str(exc).splitlines()[0] if str(exc) else ""
+                    _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
+                    return None
         _decisions["fns"][key] = fn
         _decisions["seconds"] += time.perf_counter() - t0
     k, e = len(_STATE_FIELDS), len(_STATE_FIELDS) + len(_EVAL_FIELDS)
