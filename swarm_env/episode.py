@@ -25,6 +25,7 @@ Rules (MODEL.md, "Objective"; the issue's episode rules):
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -98,7 +99,7 @@ def make_config(
     obs_clip: float = 10.0,
     device: str = "cpu",
     dtype: torch.dtype = torch.float32,
-    compile: bool = False,
+    compile: bool | None = None,
     reward: str = "survival",
     **overrides: Any,
 ) -> EnvConfig:
@@ -116,10 +117,15 @@ def make_config(
         device, dtype: of the simulator.
         compile: run each decision (``action_repeat`` physics steps and the :class:`Readout`)
             as one ``torch.compile``'d function (:meth:`Simulator.decide` with
-            ``compiled=True``): several times faster per decision at small batches once
-            compiled, the same results to float rounding;
-            the first decision compiles (tens of seconds on CPU). Default False (eager). Falls
-            back to eager with a warning when compilation fails or ``SWARM_NO_COMPILE`` is set.
+            ``compiled=True``): several times faster per decision at small batches, the same
+            results to float rounding. None (the default) means True unless the environment
+            variable ``SWARM_NO_COMPILE`` is set; False runs eagerly. The first decision of a
+            configuration compiles, lazily at the first ``step`` (about a minute on a 2-core CPU
+            the first time, with one logged notice; seconds once torch's on-disk cache holds it,
+            :func:`swarm_env.compiled.compile_cache_dir`). A short last decision (t_final not a
+            multiple of ``action_repeat``) runs eagerly rather than compiling a second function.
+            Falls back to eager with one warning when compilation fails or no C++ compiler is
+            found (or, for an explicit True, when ``SWARM_NO_COMPILE`` is set).
         reward: "survival" (the HVU's term is the change of Q_0, default) or "log_survival"
             (the change of log Q_0: minus the hazard, P1-P3 only; module docstring).
         **overrides: any :class:`Scenario` field (``t_final=5``, ``n_attackers=10``, ...).
@@ -149,8 +155,10 @@ def make_config(
     for name, w in (("shaping_attackers", shaping_attackers), ("shaping_defenders", shaping_defenders)):
         if isinstance(w, bool) or not isinstance(w, (int, float)) or w != w or abs(w) == float("inf"):
             raise ValueError(f"{name} must be a finite number, got {w!r}")
+    if compile is None:
+        compile = not os.environ.get("SWARM_NO_COMPILE")
     if not isinstance(compile, bool):
-        raise ValueError(f"compile must be True or False, got {compile!r}")
+        raise ValueError(f"compile must be True, False or None (default: on unless SWARM_NO_COMPILE), got {compile!r}")
     if reward not in REWARDS:
         raise ValueError(f"reward must be one of {', '.join(map(repr, REWARDS))}, got {reward!r}")
     if reward == "log_survival" and sc.mode == "P0":
@@ -356,8 +364,11 @@ class EngagementCore:
         u = a.to(dtype=self.sim.dtype, device=self.sim.device).clamp(-1.0, 1.0) * self.u_max
         if self.mode in ("P0", "P3"):
             u = u * active_before[..., None].to(u.dtype)
+        # compiled: one function per configuration; a short last decision (n < action_repeat) runs
+        # eagerly instead of compiling a second one. Eager: exactly n sim.step(u)
+        compiled = self.config.compile and n == self.config.action_repeat
         after, (reward, terminated, active_after, summ, obs) = self.sim.decide(
-            u, n, self.readout(view), compiled=self.config.compile)  # eager: exactly n sim.step(u)
+            u, n, self.readout(view), compiled=compiled)
         self.decisions += 1
         terminated = terminated.cpu()
         truncated = after.step.cpu() >= self.sim.n_steps

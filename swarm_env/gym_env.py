@@ -12,7 +12,9 @@ Reward                 the team reward of :mod:`swarm_env.hvu_defense_v0` (Pytho
 Same keyword arguments as :func:`swarm_env.hvu_defense_v0.parallel_env` (but ``strict``: there are
 no per-agent actions to reject); an unknown one raises ``TypeError`` in Python's wording ("got an
 unexpected keyword argument 'frameskip'", on which TorchRL's ``GymEnv`` retries without it).
-``metadata["render_fps"]`` is the decision rate. ``terminated`` follows
+``metadata["render_fps"]`` is the decision rate. As there, each decision is compiled by default
+(``compile=None``; the first ``step`` compiles, ``compile=False`` or ``SWARM_NO_COMPILE=1`` runs
+eagerly); ``gymnasium.make_vec`` (one env per copy) shares the compiled function within a process. ``terminated`` follows
 the whole-engagement rules (P0: HVU or every attacker destroyed; P3: every attacker dropped);
 ``truncated`` is t_f (or ``max_cycles`` decisions). Actions of destroyed or dropped defenders
 are ignored. ``info`` carries ``hvu_q`` and the survivors.

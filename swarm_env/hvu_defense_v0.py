@@ -92,7 +92,7 @@ Arguments
 ---------
 ``parallel_env(scenario="small_20v5", mode=None, render_mode=None, strict=False, action_repeat=None,
 k_attackers=8, k_defenders=4, shaping_attackers=0.0, shaping_defenders=0.0, max_cycles=None,
-obs_clip=10.0, device="cpu", dtype=torch.float32, compile=False, **overrides)``
+obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, **overrides)``
 
 * ``scenario``: name (``small_20v5``, ``paper_100v25``, ``paper_50v50``), YAML path, mapping or Scenario.
 * ``mode``: "P0" ... "P3" (default the scenario's).
@@ -110,10 +110,13 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, compile=False, **overrides)``
 * ``compile``: run each decision as one ``torch.compile``'d function (``Simulator.decide`` with
   ``compiled=True``): the ``action_repeat`` physics steps and the readout of the new state
   (observations, reward, termination, infos; :class:`swarm_env.episode.Readout`) in one fused
-  graph. The same results to float rounding and faster per step at B = 1 (measured: 6.3x on
-  small_20v5, 3.3x on paper_100v25) after the first decision, which compiles (seconds to tens of seconds on CPU, once per process and
-  configuration; inductor caches on disk). Default False. Falls back to eager with a warning if
-  compilation fails or the environment variable ``SWARM_NO_COMPILE`` is set.
+  graph. On by default (None: True unless the environment variable ``SWARM_NO_COMPILE`` is set);
+  ``compile=False`` runs eagerly. The same results to float rounding, and several times faster per
+  step at B = 1 (docs/performance.md). The first ``step`` of a configuration compiles, once per
+  process: about a minute on a 2-core CPU the first time (a notice is logged on the ``swarm_env``
+  logger when it takes more than a few seconds), seconds afterwards, when torch's on-disk cache
+  (``$TORCHINDUCTOR_CACHE_DIR``, else ``~/.cache/swarm_env/torchinductor``) holds the kernels.
+  Falls back to eager with one warning if compilation fails or no C++ compiler is found.
 * ``**overrides``: any Scenario field (``t_final=5``, ``n_attackers=10``, ...); an unknown keyword
   raises ``TypeError`` in Python's wording ("got an unexpected keyword argument 'frameskip'",
   which TorchRL's ``GymEnv`` relies on) with the known ones.

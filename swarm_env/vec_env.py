@@ -65,7 +65,10 @@ class HVUDefenseVecEnv(VecEnv):
         render_mode: None or "rgb_array" (``render()`` shows engagement 0).
         layout_seed: start every engagement from this seed's layout (None: each its own).
         attacker_layouts: seeds of attacker layouts faced by ``layout_seed``'s defenders.
-        **kwargs: the environment keyword arguments of :func:`swarm_env.hvu_defense_v0.parallel_env`.
+        **kwargs: the environment keyword arguments of :func:`swarm_env.hvu_defense_v0.parallel_env`;
+            as there, ``compile`` is on by default (each decision of all B engagements one compiled
+            function, compiled at the first ``step`` for this B; ``compile=False`` or
+            ``SWARM_NO_COMPILE=1`` runs eagerly).
     """
 
     def __init__(self, n_envs: int = 8, layout: str = "shared", seed: int | None = None,
