@@ -3,11 +3,24 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import random
 
 import numpy as np
 import pytest
 import torch
+
+# The environments compile each decision by default (torch.compile: about a minute cold, seconds
+# warm, per configuration). The suite builds hundreds of configurations, so it runs them eagerly;
+# subprocesses (CLI tests) inherit the switch. The tests of compilation itself remove it with the
+# ``compile_enabled`` fixture and pass compile=True or rely on the default.
+os.environ.setdefault("SWARM_NO_COMPILE", "1")
+
+
+@pytest.fixture
+def compile_enabled(monkeypatch):
+    """Compilation on for this test (SWARM_NO_COMPILE removed; restored afterwards)."""
+    monkeypatch.delenv("SWARM_NO_COMPILE", raising=False)
 
 
 @pytest.fixture(autouse=True, scope="session")

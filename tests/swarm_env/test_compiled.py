@@ -22,7 +22,7 @@ def _args(n=30, m=8, b=3, seed=0):
 
 
 @pytest.fixture(autouse=True)
-def _fresh():
+def _fresh(compile_enabled):
     compiled.reset_compiled()
     yield
     compiled.reset_compiled()

@@ -25,6 +25,11 @@ N_SUB = 3
 HOT = dict(attacker_distance=4.0, attacker_spread=6.0, defender_radius=3.0, lambda_a=1.0, lambda_d=1.0, t_final=3.0)
 
 
+@pytest.fixture(autouse=True)
+def _compilation_on(compile_enabled):
+    """These tests compile (the suite's conftest turns compilation off by default)."""
+
+
 def _hot(mode: str, **kw):
     return load_scenario("small_20v5", mode=mode, **{**HOT, **kw})
 
@@ -257,11 +262,15 @@ def test_environment_switch_disables_compiled_decisions(monkeypatch, fresh_decis
     _assert_equal(ref.state, got.state)
 
 
-def test_env_compile_option_is_plumbed_and_off_by_default():
-    assert parallel_env().config.compile is False
-    assert parallel_env(compile=True).config.compile is True
+def test_env_compile_option_is_plumbed_and_on_by_default(monkeypatch):
+    assert parallel_env().config.compile is True
+    assert parallel_env(compile=None).config.compile is True
+    assert parallel_env(compile=False).config.compile is False
     with pytest.raises(ValueError, match="compile"):
         parallel_env(compile="yes")
+    monkeypatch.setenv("SWARM_NO_COMPILE", "1")  # the switch turns the default off (silently)
+    assert parallel_env().config.compile is False
+    assert parallel_env(compile=True).config.compile is True  # then warns and runs eagerly
 
 
 # -- compiled: equal to eager to rounding ----------------------------------------------------------------
@@ -337,6 +346,32 @@ def _run_env(compile: bool, decisions: int = 12, mode: str = "P0") -> list:
 
 def test_parallel_env_compile_matches_eager():
     _check_env_compile_matches_eager("P0")
+
+
+def test_default_env_is_compiled_and_matches_compile_false_over_an_episode(monkeypatch):
+    """The default (no compile argument) runs every decision compiled (the key of the test above, reused)."""
+    used = []
+    real = simulator._compiled_decision
+
+    def counting(*args, **kwargs):
+        out = real(*args, **kwargs)
+        used.append(out is not None)
+        return out
+
+    monkeypatch.setattr(simulator, "_compiled_decision", counting)
+    (ref, ref_st), (got, got_st) = _run_env(False, decisions=10**6), _run_env(None, decisions=10**6)
+    assert len(used) == len(got) - 1 and all(used), "every decision of the default env ran compiled"
+    assert len(ref) == len(got)
+    for (obs_r, rew_r, term_r, trunc_r, info_r), (obs_g, rew_g, term_g, trunc_g, info_g) in zip(ref[1:], got[1:]):
+        assert obs_r.keys() == obs_g.keys() and term_r == term_g and trunc_r == trunc_g
+        for a in obs_r:
+            np.testing.assert_allclose(obs_g[a], obs_r[a], rtol=1e-5, atol=1e-5)
+            assert rew_g[a] == pytest.approx(rew_r[a], abs=1e-6)
+            assert info_g[a]["attackers_alive"] == info_r[a]["attackers_alive"]
+    _, _, term, trunc, _ = ref[-1]
+    assert all(term[a] or trunc[a] for a in term)  # the episode ran to its end
+    assert not ref_st.attacker_alive.all()
+    _assert_close(ref_st, got_st, 1e-5)
 
 
 @pytest.mark.slow
