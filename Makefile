@@ -64,6 +64,17 @@ bench-venvs: $(STAMP)
 	@test -x .venv-vmas/bin/python || $(PYTHON) -m venv .venv-vmas
 	.venv-vmas/bin/python -m pip install --quiet torch==2.13.0 vmas
 
+# AgileRL and BenchMARL each in a venv of its own (benchmarks/clients/, docs/integrations.md):
+# BenchMARL pins torchrl<0.12, AgileRL needs peft without declaring it; torch's CPU wheel first
+.PHONY: client-venvs
+client-venvs:
+	@test -x .venv-agilerl/bin/python || $(PYTHON) -m venv .venv-agilerl
+	.venv-agilerl/bin/python -m pip install --quiet torch==2.13.0
+	.venv-agilerl/bin/python -m pip install --quiet torch==2.13.0 . 'agilerl==2.58.*' peft
+	@test -x .venv-benchmarl/bin/python || $(PYTHON) -m venv .venv-benchmarl
+	.venv-benchmarl/bin/python -m pip install --quiet torch==2.13.0
+	.venv-benchmarl/bin/python -m pip install --quiet torch==2.13.0 torchvision==0.28.0 benchmarl==1.5.2 .
+
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .
 
