@@ -4,7 +4,7 @@ Run (mpe2 lives in a separate venv that sees the project's packages; never a pro
 
     python3 -m venv .venv-bench
     echo "$PWD/.venv/lib/python3.11/site-packages" > .venv-bench/lib/python3.11/site-packages/main_venv.pth
-    .venv-bench/bin/pip install mpe2
+    .venv-bench/bin/pip install 'mpe2==1.1.1'    # simple_tag_v3 (mpe2 1.2 renamed it simple_tag_v4)
     .venv-bench/bin/python benchmarks/bench_env.py            # add --json out.json for the numbers
 
 Measured, all in the same process (so on the same machine load):
@@ -15,10 +15,13 @@ Measured, all in the same process (so on the same machine load):
   learning defenders (M) and as our simulated bodies (N + M); all its agents learn, so its
   agent-steps/s = env-steps/s x agents. One mpe2 env step is one physics step.
 * ``HVUDefenseVecEnv`` (shared-policy layout) at B = 256: agent-steps/s = B x M / step time.
-* With ``--compile``: also the ParallelEnv and the VecEnv with ``compile=True`` (each decision one
-  ``torch.compile``'d function with its readout, :meth:`swarm_env.Simulator.decide`), and their compile time
-  (the first decision's wall time; inductor keeps an on-disk cache, so a second run of the script
-  compiles faster: set ``TORCHINDUCTOR_CACHE_DIR`` to an empty folder for a cold compile).
+* The ParallelEnv as users meet it (the default: each decision one ``torch.compile``'d function with
+  its readout, :meth:`swarm_env.Simulator.decide`) and eagerly (``compile=False``), with the first
+  decision's wall time (the compilation; torch's on-disk cache, :func:`swarm_env.compiled.compile_cache_dir`,
+  makes a second run of the script compile faster: set ``TORCHINDUCTOR_CACHE_DIR`` to an empty
+  folder for a cold compile).
+* With ``--compile``: also the VecEnv with ``compile=True`` beside its eager row (``--vec-envs 0``
+  skips the VecEnv).
 
 Torch runs single-threaded by default (``--threads``): at B = 1 extra threads only add overhead.
 ``--vec-threads 2`` also measures the VecEnv with that many threads (the ratio is then printed
@@ -28,6 +31,7 @@ both against the one-thread ParallelEnv: each face at its best setting on a quie
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -58,10 +62,12 @@ def _first_call(step) -> float:
     return time.perf_counter() - t0
 
 
-def bench_parallel(scenario: str, min_time: float, compile: bool = False) -> dict:
+def bench_parallel(scenario: str, min_time: float, compile: bool | None = None) -> dict:
+    """The ParallelEnv; ``compile=None`` is the default (compiled unless SWARM_NO_COMPILE is set)."""
     from swarm_env.hvu_defense_v0 import parallel_env
 
     env = parallel_env(scenario=scenario, mode="P2", compile=compile)
+    compile = env.config.compile
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     m = len(env.possible_agents)
@@ -73,7 +79,8 @@ def bench_parallel(scenario: str, min_time: float, compile: bool = False) -> dic
 
     first = _first_call(step)
     sec, n = _timeit(step, min_time, 5)
-    row = {"env": f"ParallelEnv {scenario}" + (" compile" if compile else ""), "agents": m, "env_steps_per_s": 1 / sec,
+    row = {"env": f"ParallelEnv {scenario}" + (" (default, compiled)" if compile else " compile=False"),
+           "agents": m, "env_steps_per_s": 1 / sec, "compiled": compile,
            "agent_steps_per_s": m / sec, "physics_steps_per_env_step": env.config.action_repeat, "iters": n}
     if compile:
         row["compile_s"] = first
@@ -82,8 +89,14 @@ def bench_parallel(scenario: str, min_time: float, compile: bool = False) -> dic
 
 def bench_mpe(n_agents: int, min_time: float) -> dict | None:
     try:
-        from mpe2 import simple_tag_v3
+        import mpe2
     except ImportError:
+        return None
+    try:  # mpe2 <= 1.1; 1.2 renamed it simple_tag_v4
+        simple_tag_v3 = importlib.import_module("mpe2.simple_tag_v3")
+    except ImportError:
+        print("mpe2 has no simple_tag_v3 (mpe2 >= 1.2 ships simple_tag_v4): pip install 'mpe2==1.1.1' in the "
+              "benchmark venv for the comparison", file=sys.stderr)
         return None
     n_good = max(1, n_agents // 5)
     n_adv = n_agents - n_good
@@ -99,11 +112,22 @@ def bench_mpe(n_agents: int, min_time: float) -> dict | None:
         env.step({a: env.action_space(a).sample() for a in env.agents})
 
     sec, n = _timeit(step, min_time, 3)
-    return {"env": f"mpe2 simple_tag_v3 ({n_good} good + {n_adv} adv)", "agents": n_agents, "env_steps_per_s": 1 / sec,
+    version = getattr(mpe2, "__version__", None) or _dist_version("mpe2")
+    return {"env": f"mpe2 {version} simple_tag_v3 ({n_good} good + {n_adv} adv)", "agents": n_agents, "env_steps_per_s": 1 / sec,
             "agent_steps_per_s": n_agents / sec, "physics_steps_per_env_step": 1, "iters": n}
 
 
+def _dist_version(name: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "?"
+
+
 def bench_vec(scenario: str, n_envs: int, min_time: float, compile: bool = False, threads: int | None = None) -> dict:
+    """The SB3 VecEnv (``compile=False`` unless asked: its compiled row needs ``--compile``)."""
     import torch
 
     from swarm_env.vec_env import HVUDefenseVecEnv
@@ -129,7 +153,7 @@ def _bench_vec(cls, scenario: str, n_envs: int, min_time: float, compile: bool, 
 
     first = _first_call(step)
     sec, n = _timeit(step, min_time, 3)
-    row = {"env": f"VecEnv {scenario} B={n_envs}" + (" compile" if compile else "") + (f" {threads} threads" if threads > 1 else ""),
+    row = {"env": f"VecEnv {scenario} B={n_envs}" + (" compile" if compile else " compile=False") + (f" {threads} threads" if threads > 1 else ""),
            "agents": venv.num_envs, "threads": threads,
            "env_steps_per_s": 1 / sec, "agent_steps_per_s": venv.num_envs / sec,
            "physics_steps_per_env_step": venv.config.action_repeat, "iters": n}
@@ -146,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vec-threads", type=int, default=None,
                    help="also measure the VecEnv with this many torch threads (e.g. 2, the cores of the machine)")
     p.add_argument("--compile", action="store_true",
-                   help="also measure the ParallelEnv and VecEnv with compile=True (and their compile times)")
+                   help="also measure the VecEnv with compile=True (and its compile time)")
     p.add_argument("--scenarios", nargs="+", default=["small_20v5", "paper_100v25"])
     p.add_argument("--json", default=None, help="also write the rows as JSON here")
     args = p.parse_args(argv)
@@ -159,34 +183,39 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for sc_name in args.scenarios:
         sc = load_scenario(sc_name)
-        ours = bench_parallel(sc_name, args.min_time)
-        rows.append(ours)
-        comp = bench_parallel(sc_name, args.min_time, compile=True) if args.compile else None
-        if comp is not None:
-            comp["speedup_vs_eager"] = comp["agent_steps_per_s"] / ours["agent_steps_per_s"]
+        eager = bench_parallel(sc_name, args.min_time, compile=False)
+        rows.append(eager)
+        comp = bench_parallel(sc_name, args.min_time)  # the default
+        if comp["compiled"]:
+            comp["speedup_vs_eager"] = comp["agent_steps_per_s"] / eager["agent_steps_per_s"]
             rows.append(comp)
+        else:
+            comp = None  # SWARM_NO_COMPILE: the default is the eager row
         for n in sorted({sc.n_defenders, sc.n_attackers + sc.n_defenders}):
             r = bench_mpe(n, args.min_time)
             if r is None:
                 print("mpe2 is not installed: see this script's docstring (a separate .venv-bench; never a "
                       "dependency of the project)", file=sys.stderr)
                 break
-            r["compare_to"] = ours["env"]
-            r["ours_per_agent_step_speedup"] = ours["agent_steps_per_s"] / r["agent_steps_per_s"]
+            r["compare_to"] = eager["env"]
+            r["ours_per_agent_step_speedup"] = eager["agent_steps_per_s"] / r["agent_steps_per_s"]
             if comp is not None:
                 r["compiled_per_agent_step_speedup"] = comp["agent_steps_per_s"] / r["agent_steps_per_s"]
             rows.append(r)
+        if args.vec_envs <= 0:
+            continue
+        ours = comp or eager
         vec = bench_vec(sc_name, args.vec_envs, args.min_time)
-        vec["speedup_per_agent_step_vs_parallel"] = vec["agent_steps_per_s"] / ours["agent_steps_per_s"]
+        vec["speedup_per_agent_step_vs_parallel"] = vec["agent_steps_per_s"] / eager["agent_steps_per_s"]
         rows.append(vec)
         if args.vec_threads and args.vec_threads != args.threads:
             tvec = bench_vec(sc_name, args.vec_envs, args.min_time, threads=args.vec_threads)
-            tvec["speedup_per_agent_step_vs_parallel"] = tvec["agent_steps_per_s"] / ours["agent_steps_per_s"]
+            tvec["speedup_per_agent_step_vs_parallel"] = tvec["agent_steps_per_s"] / eager["agent_steps_per_s"]
             rows.append(tvec)
         if args.compile:
             cvec = bench_vec(sc_name, args.vec_envs, args.min_time, compile=True)
             cvec["speedup_vs_eager"] = cvec["agent_steps_per_s"] / vec["agent_steps_per_s"]
-            cvec["speedup_per_agent_step_vs_parallel_compiled"] = cvec["agent_steps_per_s"] / comp["agent_steps_per_s"]
+            cvec["speedup_per_agent_step_vs_parallel_compiled"] = cvec["agent_steps_per_s"] / ours["agent_steps_per_s"]
             rows.append(cvec)
 
     print(f"torch {torch.__version__}, {args.threads} thread(s); ParallelEnv/VecEnv mode P2; env step = one decision")
@@ -195,11 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         notes = []
         if "ours_per_agent_step_speedup" in r:
-            notes.append(f"ours / this per agent-step: {r['ours_per_agent_step_speedup']:.2f}x eager")
+            notes.append(f"ours / this per agent-step: {r['ours_per_agent_step_speedup']:.2f}x compile=False")
             if "compiled_per_agent_step_speedup" in r:
-                notes[-1] += f", {r['compiled_per_agent_step_speedup']:.2f}x compiled"
+                notes[-1] += f", {r['compiled_per_agent_step_speedup']:.2f}x default (compiled)"
         if "speedup_per_agent_step_vs_parallel" in r:
-            notes.append(f"{r['speedup_per_agent_step_vs_parallel']:.1f}x the ParallelEnv per agent-step")
+            notes.append(f"{r['speedup_per_agent_step_vs_parallel']:.1f}x the eager ParallelEnv per agent-step")
         if "speedup_vs_eager" in r:
             notes.append(f"{r['speedup_vs_eager']:.2f}x eager; first decision (compile) {r['compile_s']:.1f} s")
         if "speedup_per_agent_step_vs_parallel_compiled" in r:
