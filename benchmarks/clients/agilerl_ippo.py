@@ -29,47 +29,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
 import torch
-from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 import swarm_env
+from swarm_env.wrappers import KeepDeadDefenders
 
 # small_20v5 in P0 with a close, lethal fight: the attackers kill defenders within a few decisions,
 # so defenders leave `agents` mid-episode (the same settings as tests/integrations' LETHAL)
 LETHAL = dict(scenario="small_20v5", mode="P0", t_final=10.0, lambda_a=3.0, lambda_d=1.0, attacker_distance=14.0)
-
-
-class KeepDeadDefenders(BaseParallelWrapper):
-    """PettingZoo ParallelEnv wrapper: a destroyed defender stays in ``agents`` until the episode ends.
-
-    AgileRL's learners assume a fixed set of agents per step: the NaN placeholder observations
-    its vector env writes for departed agents reach ``learn`` and make the loss NaN. This is
-    death masking (SuperSuit's ``black_death``): after its death a defender observes zeros,
-    gets reward 0, and its actions are dropped; it is terminated with the others at the end.
-    The simulation is unchanged (the defender is dead in the simulator all the same).
-    """
-
-    def __init__(self, env):
-        super().__init__(env)
-        self.agents: list[str] = []
-
-    def reset(self, seed=None, options=None):
-        obs, infos = self.env.reset(seed=seed, options=options)
-        self.agents = self.env.possible_agents[:]
-        return obs, infos
-
-    def step(self, actions):
-        obs, rew, term, trunc, infos = self.env.step({a: actions[a] for a in self.env.agents})
-        over = not self.env.agents
-        agents = self.agents
-        obs = {a: obs[a] if a in obs else np.zeros(self.observation_space(a).shape, np.float32) for a in agents}
-        rew = {a: float(rew.get(a, 0.0)) for a in agents}
-        # a death mid-episode is not reported; at the end the dead are terminated, the rest as the env says
-        term = {a: bool(term.get(a, True)) and over for a in agents}
-        trunc = {a: bool(trunc.get(a, False)) and over for a in agents}
-        infos = {a: infos.get(a, {}) for a in agents}
-        if over:
-            self.agents = []
-        return obs, rew, term, trunc, infos
 
 
 def make_env(**overrides):
