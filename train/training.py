@@ -328,6 +328,12 @@ class _Evaluate(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
+        if self.freq and self.cfg.policy.residual and self.model.num_timesteps == 0 and not self.log.history:
+            # a residual policy starts as its base (near-zero correction): evaluated at timestep 0
+            # the base enters the best-model selection, so the kept best_policy.pt is never worse
+            # than the base on this evaluation (PPO fine-tuning can degrade it: docs/ppo_p2_drift.md)
+            self.evaluate()
+            self.logger.dump(0)
 
     def evaluate(self, final: bool = False) -> dict[str, Any]:
         venv = self.model.get_vec_normalize_env()

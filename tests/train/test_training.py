@@ -165,3 +165,21 @@ def test_residual_policy_adds_the_heuristic_action():
     base.reset(sim)
     want = (0.25 + base(st) / sc.defender_max_accel).clamp(-1, 1) * sc.defender_max_accel
     assert torch.allclose(ctrl(st), want)
+
+
+def test_residual_run_is_evaluated_at_timestep_zero_so_the_best_model_can_be_its_base(tmp_path):
+    """A residual policy starts as its base: the periodic evaluation includes timestep 0, and
+    when no later evaluation scores higher the kept best model is the untrained one."""
+    cfg = load_train_config({**TINY, "policy": {"net_arch": [8], "residual": "greedy"}})
+    out = tmp_path / "run"
+    train(cfg, out, progress=False)
+    hist = json.loads((out / "eval_history.json").read_text())
+    assert [h["timesteps"] for h in hist] == [0, 160, 320, 480, 480]
+    best = json.loads((out / "best.json").read_text())
+    scores = [h["hvu_survival"]["mean"] for h in hist]
+    assert best["hvu_survival"] == max(scores)
+    assert best["timesteps"] == hist[scores.index(max(scores))]["timesteps"]  # the first of the best (ties keep it)
+    # a run without a residual keeps the old schedule (its untrained policy is not a meaningful base)
+    out2 = tmp_path / "plain"
+    train(load_train_config(TINY), out2, progress=False)
+    assert [h["timesteps"] for h in json.loads((out2 / "eval_history.json").read_text())] == [160, 320, 480, 480]
