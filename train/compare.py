@@ -215,13 +215,19 @@ def _optimized(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log, pr
 
 
 def _recorded_build_s(folder: Path) -> float | None:
-    """The optimisation's own wall time when the artefact was built (also when it is reused now)."""
+    """The optimisation's or the training's own wall time when the artefact was built (also when it is
+    reused now): ``optimize.json`` of an optimisation, ``results.json`` of a ``swarm train`` run."""
     import json
 
-    try:
-        return float(json.loads((folder / "optimize.json").read_text())["wall_s"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+    for name, keys in (("optimize.json", ("wall_s",)), ("results.json", ("wall_s", "wall_s_this_session"))):
+        try:
+            data = json.loads((folder / name).read_text())
+        except (OSError, ValueError):
+            continue
+        for key in keys:  # an SB3 run records its last session's time only
+            if isinstance(data, dict) and isinstance(data.get(key), (int, float)):
+                return float(data[key])
+    return None
 
 
 def _trained(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log, progress: bool = True) -> str:
@@ -269,6 +275,7 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print, progress: boo
             extra["build_s"] = _recorded_build_s(folder)
         elif entry.train is not None:
             spec = _trained(entry, cfg, folder, log, progress)
+            extra["build_s"] = _recorded_build_s(folder)
         else:
             spec = _substitute(entry.spec, built)
         built[entry.label] = spec
