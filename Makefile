@@ -44,14 +44,15 @@ chromium:
 # A plain (non-editable) install, as a new user gets it: build the wheel, install it with torch's
 # CPU wheel (pinned, from disk) into a fresh venv, run tests/integrations/wheel_smoke.py from an
 # empty folder outside the checkout. Fast: the venv gets no pip of its own (.venv's pip installs
-# into it) and nothing is byte-compiled ahead.
+# into it) and nothing is byte-compiled ahead; the env's decisions run eagerly (SWARM_NO_COMPILE: a
+# cold torch.compile costs 1-2 minutes, and the suite tests the compiled decision already).
 wheel-smoke: $(STAMP)
 	rm -rf build/lib build/bdist.* $(WHEEL_DIR) $(WHEEL_VENV)
 	$(BIN)/python -m pip wheel --quiet --no-deps --no-build-isolation -w $(WHEEL_DIR) .
 	$(PYTHON) -m venv --without-pip $(WHEEL_VENV)
 	$(BIN)/python -m pip --python $(WHEEL_VENV)/bin/python install --quiet --no-compile torch==2.13.0 $(WHEEL_DIR)/*.whl
 	@tmp=$$(mktemp -d) && cd $$tmp && \
-	  $(CURDIR)/$(WHEEL_VENV)/bin/python - $(CURDIR) < $(CURDIR)/tests/integrations/wheel_smoke.py; \
+	  SWARM_NO_COMPILE=1 $(CURDIR)/$(WHEEL_VENV)/bin/python - $(CURDIR) < $(CURDIR)/tests/integrations/wheel_smoke.py; \
 	  rc=$$?; rm -rf $$tmp; exit $$rc
 
 # the separate venvs of the benchmarks' peers (never project dependencies): mpe2 in .venv-bench

@@ -61,7 +61,8 @@ Rewards
 -------
 One team reward, the same for every agent: ``r = Q_0(after) - Q_0(before)`` per decision, so the
 undiscounted episode sum is ``-(1 - Q_0(t_f))`` (minus the probability that the HVU is
-destroyed; in P0 -1 when it is destroyed, else 0). Optional shaping:
+destroyed; in P0 -1 when it is destroyed, else 0); with ``reward="log_survival"`` (P1-P3) the HVU's
+term is ``log Q_0(after) - log Q_0(before)`` instead. Optional shaping:
 ``+ shaping_attackers * (decrease of sum of attacker Q) - shaping_defenders * (decrease of sum of
 defender Q)`` (default weights 0).
 
@@ -92,7 +93,7 @@ Arguments
 ---------
 ``parallel_env(scenario="small_20v5", mode=None, render_mode=None, strict=False, action_repeat=None,
 k_attackers=8, k_defenders=4, shaping_attackers=0.0, shaping_defenders=0.0, max_cycles=None,
-obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, **overrides)``
+obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, reward="survival", **overrides)``
 
 * ``scenario``: name (``small_20v5``, ``paper_100v25``, ``paper_50v50``), YAML path, mapping or Scenario.
 * ``mode``: "P0" ... "P3" (default the scenario's).
@@ -104,6 +105,8 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, **overrides)``
 * ``action_repeat``: physics steps per decision (default ``round(0.5 / dt)``).
 * ``k_attackers``, ``k_defenders``: observation sizes.
 * ``shaping_attackers``, ``shaping_defenders``: reward weights.
+* ``reward``: "survival" (the HVU's term is the change of Q_0) or "log_survival" (the change of
+  log Q_0, whose episode sum is log Q_0(t_f); P1-P3 only).
 * ``max_cycles``: truncate after this many decisions.
 * ``obs_clip``: scaled positions and velocities are clipped to +-obs_clip.
 * ``device``, ``dtype``: of the simulator (torch device, float32 or float64).
