@@ -458,8 +458,30 @@ def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
 
 def build_model(cfg: TrainConfig, venv, tensorboard_log: str | None):
     cls = algo_class(cfg.algo)
-    return cls("MlpPolicy", venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
-               policy_kwargs=sb3_policy_kwargs(cfg), device=cfg.device, **cfg.algo_kwargs)
+    model = cls("MlpPolicy", venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
+                policy_kwargs=sb3_policy_kwargs(cfg), device=cfg.device, **cfg.algo_kwargs)
+    if cfg.policy.residual:
+        zero_action_layer(model)
+    return model
+
+
+def zero_action_layer(model) -> None:
+    """Start a residual policy at exactly zero correction: the last layer of the action (PPO's
+    Gaussian mean, SAC's and TD3's actor) is zeroed, so the untrained policy's deterministic action
+    is 0 and the residual controller is exactly its base (SB3 initialises that layer with a small
+    non-zero gain, which made the "untrained" residual differ from its base)."""
+    layers = []
+    if hasattr(model, "actor"):  # SAC: actor.mu is the last Linear; TD3: actor.mu is the whole MLP ending in Tanh
+        mu = model.actor.mu
+        layers.append(mu if isinstance(mu, torch.nn.Linear) else [m for m in mu if isinstance(m, torch.nn.Linear)][-1])
+    else:
+        layers.append(model.policy.action_net)
+    with torch.no_grad():
+        for lin in layers:
+            lin.weight.zero_()
+            lin.bias.zero_()
+    if getattr(model, "actor_target", None) is not None:
+        model.actor_target.load_state_dict(model.actor.state_dict())
 
 
 def _actor_actions(model, obs: torch.Tensor) -> torch.Tensor:

@@ -183,3 +183,25 @@ def test_residual_run_is_evaluated_at_timestep_zero_so_the_best_model_can_be_its
     out2 = tmp_path / "plain"
     train(load_train_config(TINY), out2, progress=False)
     assert [h["timesteps"] for h in json.loads((out2 / "eval_history.json").read_text())] == [160, 320, 480, 480]
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+def test_untrained_residual_policy_is_exactly_its_base(algo):
+    """The action layer of a residual policy starts at zero: the deterministic action is exactly 0, so
+    the untrained residual controller is its base (not merely close to it)."""
+    import numpy as np
+
+    from train.training import _make_env, build_model
+
+    kw = {} if algo == "ppo" else {"algo_kwargs": {"learning_starts": 10, "buffer_size": 1000}}
+    cfg = load_train_config({**TINY, **kw, "algo": algo, "policy": {"net_arch": [8], "residual": "greedy"}})
+    venv = _make_env(cfg)
+    try:
+        model = build_model(cfg, venv, None)
+        obs = venv.reset()
+        act, _ = model.predict(obs, deterministic=True)
+        assert np.array_equal(act, np.zeros_like(act)) and np.abs(obs).max() > 0
+        plain = build_model(load_train_config({**TINY, **kw, "algo": algo, "policy": {"net_arch": [8]}}), venv, None)
+        assert np.abs(plain.predict(obs, deterministic=True)[0]).max() > 0  # SB3's own init, without a residual
+    finally:
+        venv.close()
