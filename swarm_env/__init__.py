@@ -5,7 +5,7 @@ from .observations import ObservationSpec, defender_observations, global_state
 from .physics import Params
 from .registration import ENV_ID, register_envs
 from .scenario import MODES, Scenario, ScenarioError, available_scenarios, load_scenario
-from .simulator import Controller, Rollout, SimState, Simulator, initial_layout
+from .simulator import Controller, Rollout, SimState, Simulator, initial_layout, layout_set
 
 register_envs()
 
@@ -24,6 +24,7 @@ __all__ = [
     "defender_observations",
     "global_state",
     "initial_layout",
+    "layout_set",
     "load_scenario",
     "parallel_env",
     "register_envs",

@@ -709,6 +709,30 @@ def initial_layout(
     return st.attacker_pos[0].clone(), st.defender_pos[0].clone()
 
 
+def layout_set(
+    scenario: Scenario, layout_seed: int, attacker_seeds: Sequence[int], runs: int = 1,
+    device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Initial positions of a layout set: (L * runs, N, 3) attackers and (M, 3) defenders.
+
+    Our deployment is fixed, the swarm is not: the defenders are ``layout_seed``'s in every
+    engagement, the attackers of layout l are ``initial_layout(scenario, attacker_seeds[l])``'s,
+    repeated ``runs`` times (engagement ``l * runs + r`` is layout l's r-th). The one construction
+    of held-out evaluation sets, robust plans over layouts and training batches over layouts.
+    """
+    seeds = [int(x) for x in attacker_seeds]
+    if not seeds:
+        raise ValueError("attacker_seeds: give at least one layout seed")
+    if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+        raise ValueError(f"runs must be a positive int, got {runs!r}")
+    dfd = initial_layout(scenario, layout_seed, device=device, dtype=dtype)[1]
+    first: dict[int, torch.Tensor] = {}
+    for x in seeds:
+        if x not in first:
+            first[x] = initial_layout(scenario, x, device=device, dtype=dtype)[0]
+    return torch.stack([first[x] for x in seeds]).repeat_interleave(runs, dim=0), dfd
+
+
 def _scatter(old, ids: torch.Tensor, new):
     """Copy of dataclass ``old`` with rows ``ids`` replaced by ``new`` (no in-place change of old)."""
     out = {}

@@ -23,7 +23,7 @@ Fixed layouts (opt-in, for policies tied to one deployment such as a residual on
 plan): ``layout_seed=s`` starts every engagement from ``initial_layout(scenario, s)`` (the P0 draws
 still differ by episode); with ``attacker_layouts=[...]`` as well, the defenders are ``s``'s and
 the attackers come from the listed layout seeds, engagement b taking layout
-``(b + B * e) % L`` at its e-th reset (the layout set of :func:`train.evaluation.layout_set`).
+``(b + B * e) % L`` at its e-th reset (the layout set of :func:`swarm_env.layout_set`).
 
 Requires t_final to be a multiple of ``action_repeat * dt`` (every engagement then takes the same
 number of physics steps in every decision); the B = 1 environments also handle a short last
@@ -47,7 +47,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 from . import rng
 from .episode import EngagementCore, make_config, summary_dict
 from .observations import defender_observations, global_state
-from .simulator import initial_layout
+from .simulator import layout_set
 from .validation import as_real_array, check_seed
 
 __all__ = ["HVUDefenseVecEnv", "make_vec_env"]
@@ -120,9 +120,7 @@ class HVUDefenseVecEnv(VecEnv):
         seeds = [layout_seed] if attacker_layouts is None else [check_seed(x, "attacker_layouts") for x in attacker_layouts]
         if not seeds:
             raise ValueError("attacker_layouts: give at least one layout seed")
-        sc, opts = self.scenario, dict(device=self.config.device, dtype=self.config.dtype)
-        dfd = initial_layout(sc, layout_seed, **opts)[1]
-        return torch.stack([initial_layout(sc, x, **opts)[0] for x in seeds]), dfd
+        return layout_set(self.scenario, layout_seed, seeds, device=self.config.device, dtype=self.config.dtype)
 
     def _reset_core(self, seed: Sequence[int] | None = None, env_ids: torch.Tensor | None = None):
         """Reset engagements (all, or ``env_ids``), placing the fixed layouts when there are any."""

@@ -48,7 +48,7 @@ import torch
 
 from agents.apg import APGController, save_apg_policy
 from agents.optimizer import all_flags_alive, log_hazard_objective, log_hazard_terms
-from swarm_env import Scenario, Simulator, initial_layout, load_scenario
+from swarm_env import Scenario, Simulator, layout_set, load_scenario
 from swarm_env.physics import LOG_ZERO, log1mexp_of_log
 from swarm_env.rng import training_layout_seeds
 
@@ -86,8 +86,9 @@ class APGBatches:
         self.pool = training_layout_seeds(a.layout_pool, offset=cfg.seed)
         self.nominal = a.include_nominal
         self.size = a.layouts
-        self.defenders = initial_layout(scenario, self.layout_seed, dtype=dtype)[1]
-        self._att = {s: initial_layout(scenario, s, dtype=dtype)[0] for s in [self.layout_seed, *self.pool]}
+        seeds = [self.layout_seed, *self.pool]
+        att, self.defenders = layout_set(scenario, self.layout_seed, seeds, dtype=dtype)
+        self._att = dict(zip(seeds, att, strict=True))
 
     def seeds(self, iteration: int) -> list[int]:
         return layout_cycle(self.layout_seed, self.pool, self.size, self.nominal, iteration)

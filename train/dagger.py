@@ -42,7 +42,7 @@ from typing import Any
 import torch
 
 from agents.apg import APGController
-from swarm_env import Scenario, SimState, Simulator, initial_layout, load_scenario
+from swarm_env import Scenario, SimState, Simulator, layout_set, load_scenario
 from swarm_env.rng import training_layout_seeds
 
 from .apg import FeedbackTrainer, layout_cycle, train_feedback
@@ -127,8 +127,7 @@ class _Dagger(FeedbackTrainer):
         self._resolve()  # a bad spec fails here, before any round
         self.layout_seed = cfg.env.layout_seed if cfg.env.layout_seed is not None else 0
         self.pool = training_layout_seeds(d.layout_pool, offset=cfg.seed)
-        att, self.defenders = initial_layout(self.scenario, self.layout_seed)
-        self._att = {self.layout_seed: att}
+        self.defenders = layout_set(self.scenario, self.layout_seed, [self.layout_seed])[1]
         self.x = torch.zeros(0, self.ctrl.policy.obs_dim)
         self.y = torch.zeros(0, 3)
 
@@ -136,13 +135,7 @@ class _Dagger(FeedbackTrainer):
         return layout_cycle(self.layout_seed, self.pool, self.d.layouts, self.d.include_nominal, round_)
 
     def _attackers(self, round_: int) -> torch.Tensor:
-        per = self.d.runs // self.d.layouts
-        rows = []
-        for s in self.seeds(round_):
-            if s not in self._att:
-                self._att[s] = initial_layout(self.scenario, s)[0]
-            rows += [self._att[s]] * per
-        return torch.stack(rows)
+        return layout_set(self.scenario, self.layout_seed, self.seeds(round_), self.d.runs // self.d.layouts)[0]
 
     def state(self) -> dict[str, Any]:
         return {"x": self.x, "y": self.y}

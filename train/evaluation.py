@@ -26,10 +26,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from swarm_env import Rollout, Scenario, Simulator, initial_layout, load_scenario
+from swarm_env import Rollout, Scenario, Simulator, initial_layout, layout_set, load_scenario
 from swarm_env.stats import SurvivalCurves, mean_interval, survival_curves, wilson_interval
 
-__all__ = ["evaluate_controller", "layout_set", "summary"]
+__all__ = ["evaluate_controller", "layout_set", "summary"]  # layout_set: swarm_env.layout_set, re-exported
 
 
 def evaluate_controller(
@@ -95,7 +95,7 @@ def evaluate_controller(
     t0 = time.perf_counter()
     sim = Simulator(sc, batch_size=batch, seed=seed, dtype=dtype)
     if attacker_layouts is not None:
-        att, dfd = layout_set(sc, layout_seed, attacker_layouts, per_layout, dtype)
+        att, dfd = layout_set(sc, layout_seed, attacker_layouts, per_layout, dtype=dtype)
         sim.reset(attacker_pos=att, defender_pos=dfd)
     elif layout_seed is not None:
         att, dfd = initial_layout(sc, layout_seed, dtype=dtype)
@@ -125,18 +125,6 @@ def evaluate_controller(
             hvu_pos=hist.final.hvu_pos[0].double().numpy(),
         )
     return out
-
-
-def layout_set(sc: Scenario, layout_seed: int, attacker_layouts: Sequence[int], runs: int = 1,
-               dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
-    """Initial positions of a layout set: (L * runs, N, 3) attackers, (M, 3) defenders.
-
-    Attackers of layout l come from ``initial_layout(sc, attacker_layouts[l])``, repeated ``runs``
-    times; the defenders are ``layout_seed``'s in every engagement.
-    """
-    _, dfd = initial_layout(sc, layout_seed, dtype=dtype)
-    att = torch.stack([initial_layout(sc, s, dtype=dtype)[0] for s in attacker_layouts])
-    return att.repeat_interleave(runs, dim=0), dfd
 
 
 def _interval(mean: float, lo: float, hi: float) -> dict[str, float]:

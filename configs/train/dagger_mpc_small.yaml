@@ -4,6 +4,9 @@
 # the states the student reaches and labels every decision (Ross et al. 2011). Collected in P0, so the
 # labels answer P0's random losses, which is where feedback beats the plan. The student then acts in
 # well under a millisecond per decision, with no optimisation online.
+# Measured: 653 s for 4 rounds at load ~4 (2 cores, one thread); the best student (round 2's) scores
+# 0.885 [0.833, 0.922] on layout 0 (P0, 200 runs, seed 0; the open-loop plan 0.710) and 0.871 [0.849, 0.890]
+# on 20 held-out layouts x 50 (README, section Training defenders).
 # The plan first:  swarm optimize --scenario small_20v5 --mode P2 --iters 60 --out runs/opt_small
 name: dagger_mpc_small
 scenario: small_20v5
@@ -15,7 +18,7 @@ dagger:
   layouts: 1            # the nominal attackers only (the plan's layout)
   teacher_rounds: 1
   mode: P0
-  epochs: 15
+  epochs: 10
   batch_size: 1024
   lr: 1e-3
 policy:

@@ -439,3 +439,18 @@ def test_rng_tensor_hash_matches_python_reference():
     assert 0 <= u.min() and u.max() < 1
     assert abs(u.mean().item() - 0.5) < 0.003
     assert rng.engagement_key(0, 0) != rng.engagement_key(0, 1) != rng.engagement_key(1, 0)
+
+
+def test_layout_set_is_the_defenders_of_one_seed_against_each_attacker_layout():
+    from swarm_env import initial_layout, layout_set
+
+    sc = load_scenario("small_20v5")
+    att, dfd = layout_set(sc, 3, [5, 7, 5], runs=2)
+    assert att.shape == (6, sc.n_attackers, 3) and dfd.shape == (sc.n_defenders, 3)
+    assert torch.equal(dfd, initial_layout(sc, 3)[1])
+    for i, s in enumerate([5, 5, 7, 7, 5, 5]):
+        assert torch.equal(att[i], initial_layout(sc, s)[0])
+    with pytest.raises(ValueError, match="at least one layout seed"):
+        layout_set(sc, 0, [])
+    with pytest.raises(ValueError, match="runs must be a positive int"):
+        layout_set(sc, 0, [1], runs=0)
