@@ -114,3 +114,33 @@ def test_batch_loss_log_mean_is_the_log_of_the_batch_mean_loss_probability() -> 
     assert float(mean_log) == pytest.approx(float(j[on].mean()), rel=1e-12)
     with pytest.raises(ValueError, match="aggregate"):
         batch_loss(j, terms, keep, "median", 1.0, 0.0)
+
+
+def test_p0_branch_starts_the_differentiable_mode_from_a_realised_p0_state() -> None:
+    """apg.branch_p0: the P2 simulator starts where a P0 realisation of the current policy stands at
+    a decision time drawn from (seed, iteration); Q is the realised alive flags, the HVU's log Q is
+    counted from the branch, and engagements already decided get weight 0."""
+    from train.apg import p0_branch
+
+    cfg = TrainConfig(**{**TINY, "scenario_overrides": dict(t_final=8.0, attacker_distance=12.0, lambda_a=2.0),
+                         "apg": {**TINY["apg"], "branch_p0": True, "branch_window": 40}})
+    sc = load_scenario("small_20v5", **cfg.scenario_overrides)
+    batches = APGBatches(cfg, sc.replace(mode="P2"))
+    ctrl = APGController.from_config(cfg)
+    sim0 = Simulator(sc.replace(mode="P0"), batch_size=3, seed=0)
+    sim = Simulator(sc.replace(mode="P2"), batch_size=3, seed=0)
+    steps = set()
+    for it in range(4):
+        keep = p0_branch(sim0, sim, ctrl, batches, cfg, it)
+        st, st0 = sim.state, sim0.state
+        k = int(st.step.max())
+        steps.add(k)
+        assert k % 10 == 0 and torch.equal(st.step, st0.step)  # a decision time, the P0 run's own
+        assert torch.equal(st.attacker_q, st0.attacker_alive.to(st.attacker_q.dtype))
+        assert torch.equal(st.defender_q, st0.defender_alive.to(st.defender_q.dtype))
+        assert torch.equal(st.defender_pos, st0.defender_pos) and float(st.hvu_log_q.abs().max()) == 0.0
+        assert torch.equal(keep.bool(), st0.hvu_alive & st0.attacker_alive.any(-1))
+        again = Simulator(sc.replace(mode="P2"), batch_size=3, seed=0)
+        p0_branch(Simulator(sc.replace(mode="P0"), batch_size=3, seed=0), again, ctrl, batches, cfg, it)
+        assert torch.equal(again.state.defender_pos, st.defender_pos)  # a pure function of (seed, iteration)
+    assert len(steps) > 1  # the branch time varies with the iteration
