@@ -1,4 +1,6 @@
 # Analytic policy gradients (algo: apg), residual on the Bernstein (P2) plan of small_20v5, layout seed 0.
+# Measured: 40 iterations in 396 s at load ~3 (the 60 of an earlier run took 1,149 s at load 4-7 and
+# evaluated flat after iteration 20); P0 0.715 [0.649, 0.773] on layout 0 (200 runs), 0.706 on 20 held-out x 50.
 # The plan first:  swarm optimize --scenario small_20v5 --mode P2 --iters 60 --out runs/opt_small
 # The base action is the plan tracker's (every physics step), the policy adds a correction held for
 # each 0.5 s decision; its last layer starts at zero, so training starts from the plan's result.
@@ -8,7 +10,7 @@ name: apg_plan_small
 scenario: small_20v5
 algo: apg
 apg:
-  iterations: 60
+  iterations: 40
   layouts: 8            # per iteration: the nominal attackers + 7 from the pool
   layout_pool: 64
   include_nominal: true
