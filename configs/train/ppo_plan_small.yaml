@@ -3,7 +3,9 @@
 # Every training engagement starts from the plan's layout (env.layout_seed); the base action is the
 # plan tracker's at each 0.5 s decision (held, as the VecEnv holds every action), the policy adds a
 # correction. Trained in P2: the plan tracker needs every engagement of the batch at the same time,
-# which P0's early terminations (independent auto-resets) break. Budget: about 15 minutes on 2 cores.
+# which P0's early terminations (independent auto-resets) break. Measured: 180 s at load ~3; its P0
+# evaluations (100 runs) read 0.70 at timestep 0 (the plan tracker held per decision), then 0.70, 0.66, 0.61,
+# 0.64, final 0.60: PPO in P2 degrades its base (docs/ppo_p2_drift.md); the kept best model is the base.
 name: ppo_plan_small
 scenario: small_20v5
 layout: shared
