@@ -20,12 +20,11 @@ import torch
 
 import train.training as tr
 
-
 _orig_reset = tr.ResidualVecEnv.reset
 
 
 def reset(self):
-    obs = _orig_reset(self)
+    _orig_reset(self)
     raw = self.raw
     core = raw._core
     h = core.config.n_decisions
