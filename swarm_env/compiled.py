@@ -3,8 +3,11 @@
 The all-pairs evaluation (:func:`swarm_env.physics.evaluate_all_pairs`) is a short chain of
 elementwise passes over (chunk, N, N + M) pair matrices around two batched matrix products;
 inductor fuses the passes into a few loops (C++/OpenMP on CPU, Triton on GPU), which saves memory
-traffic. The per-chunk kernel is compiled once per process (``dynamic=False``: one specialisation
-per chunk shape and dtype, cached by torch) and used by :func:`compiled_all_pairs`.
+traffic. The per-chunk kernel (:func:`swarm_env.physics._evaluate_traced`: the eager kernel's
+formulas without ``out=`` writes into views, so Dynamo traces it as one graph) is compiled once per
+process (``dynamic=False``: one specialisation per chunk shape and dtype, cached by torch) and used
+by :func:`compiled_all_pairs`; when a gradient is needed on CPU the eager kernel with its
+hand-written backward runs instead (it is faster there).
 
 Compilation needs a C++ compiler on CPU (gcc) and takes tens of seconds the first time; when it
 is unavailable or fails, :func:`compiled_all_pairs` warns once and runs the eager kernel, so
@@ -175,7 +178,7 @@ def slow_compile_notice(what: str) -> Iterator[None]:
 
 def _kernel():
     if _state["fn"] is None:
-        _state["fn"] = torch.compile(physics._evaluate, dynamic=False, fullgraph=False)
+        _state["fn"] = torch.compile(physics._evaluate_traced, dynamic=False, fullgraph=False)
     return _state["fn"]
 
 
@@ -186,7 +189,11 @@ def _fallback(reason: str) -> None:
 
 
 def _compiled_chunk(p: Params, *args) -> Evaluation:
-    if _state["failed"] is not None:
+    grad = torch.is_grad_enabled() and any(a.requires_grad for a in args)
+    if _state["failed"] is not None or (grad and args[0].device.type == "cpu"):
+        # a gradient on CPU: the eager kernel and its hand-written backward, 2.7x faster than
+        # inductor's fused forward with AOTAutograd's backward on the 2-core machine we measured
+        # (inductor's vectorised erfc is 2.3x slower than eager's; docs/performance.md)
         return physics._evaluate(p, *args)
     fn = _kernel()
     sig = (p, *((a.shape, a.dtype, a.device, a.requires_grad) for a in args))

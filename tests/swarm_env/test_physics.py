@@ -158,3 +158,86 @@ def test_batched_kernel_matches_reference_forces(n, m, seed):
     t = lambda a: torch.tensor(a, dtype=D64)[None]  # noqa: E731
     ev = evaluate(Params.from_scenario(sc), t(x), t(s).reshape(1, m, 3), t(h), t(ca), t(cd), t(ca), t(cd))
     np.testing.assert_allclose(ev.force[0].numpy(), ref, rtol=1e-9, atol=1e-9)
+
+
+# -- the fused all-pairs kernel: hand-written backward, scratch buffers, chunks -----------------
+def _kernel_args(n: int, m: int, b: int, dtype=D64, seed: int = 0):
+    """A configuration with every regime: a pair inside r_min (clamped), pairs beyond the cut-offs
+    and with capped damage kernels, weights in (0, 1)."""
+    sc = load_scenario(None, n_attackers=n, n_defenders=m)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(b, n, 3, generator=g, dtype=dtype) * 8 - 4
+    x[:, 1] = x[:, 0] + 0.01  # |x_0 - x_1| < r_min
+    s = torch.rand(b, m, 3, generator=g, dtype=dtype) * 16 - 8
+    s[:, 0] = 40.0  # far beyond every cut-off: capped kernels
+    h = torch.rand(b, 3, generator=g, dtype=dtype) * 8 - 4
+    w = [torch.rand(b, k, generator=g, dtype=dtype) * 0.8 + 0.1 for k in (n, m, n, m)]
+    return Params.from_scenario(sc), x, s, h, *w
+
+
+def test_pair_kernel_gradcheck():
+    from swarm_env.physics import evaluate_all_pairs
+
+    p, *args = _kernel_args(6, 3, 2)
+
+    def f(*a):
+        ev = evaluate_all_pairs(p, *a)
+        return ev.force, ev.log_att, ev.log_def, ev.log_hvu
+
+    assert torch.autograd.gradcheck(f, tuple(a.clone().requires_grad_(True) for a in args))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, D64])
+def test_pair_kernel_backward_equals_autograd_of_the_traced_kernel(dtype):
+    from swarm_env.physics import _pair_forward_traced, evaluate_all_pairs
+
+    p, *args = _kernel_args(30, 8, 3, dtype)
+    grads = []
+    for fn in (lambda *a: evaluate_all_pairs(p, *a), lambda *a: _pair_forward_traced(p, *a)):
+        xs = [a.clone().requires_grad_(True) for a in args]
+        out = fn(*xs)
+        out = (out.force, out.log_att, out.log_def, out.log_hvu) if hasattr(out, "force") else out
+        g = torch.Generator().manual_seed(1)
+        loss = sum((o * torch.randn(o.shape, generator=g, dtype=dtype)).sum() for o in out)
+        grads.append(torch.autograd.grad(loss, xs))
+    tol = 1e-11 if dtype == D64 else 2e-4
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, rtol=tol, atol=tol * float(b.abs().max())), float((a - b).abs().max())
+
+
+def test_traced_kernel_matches_eager():
+    from swarm_env.physics import _pair_forward_traced, evaluate_all_pairs
+
+    p, *args = _kernel_args(30, 8, 3)
+    ref = evaluate_all_pairs(p, *args)
+    for f, got in zip(("force", "log_att", "log_def", "log_hvu"), _pair_forward_traced(p, *args)):
+        assert torch.allclose(got, getattr(ref, f), rtol=1e-12, atol=1e-13), f
+
+
+def test_pair_kernel_scratch_never_aliases_results():
+    from swarm_env import physics
+
+    for dtype in (torch.float32, D64):
+        p, *a1 = _kernel_args(20, 5, 4, dtype, seed=1)
+        _, *a2 = _kernel_args(20, 5, 4, dtype, seed=2)
+        first = physics.evaluate_all_pairs(p, *a1)
+        kept = [t.clone() for t in (first.force, first.log_att, first.log_def, first.log_hvu)]
+        physics.evaluate_all_pairs(p, *a2)  # reuses the scratch buffers
+        xs = [t.clone().requires_grad_(True) for t in a2]
+        ev = physics.evaluate_all_pairs(p, *xs)
+        (ev.force.sum() + ev.log_hvu.sum()).backward()  # the backward's scratch too
+        assert all(torch.equal(k, t) for k, t in zip(kept, (first.force, first.log_att, first.log_def, first.log_hvu)))
+        physics.release_scratch()
+        again = physics.evaluate_all_pairs(p, *a1)
+        assert torch.equal(again.force, first.force) and torch.equal(again.log_hvu, first.log_hvu)
+
+
+def test_chunked_kernel_equals_one_chunk(monkeypatch):
+    from swarm_env import physics
+
+    p, *args = _kernel_args(12, 4, 7)
+    whole = physics.evaluate_all_pairs(p, *args)
+    monkeypatch.setattr(physics, "_chunk_size", lambda n, m: 3)
+    parts = physics.evaluate_all_pairs(p, *args)
+    for f in ("force", "log_att", "log_def", "log_hvu"):
+        assert torch.allclose(getattr(parts, f), getattr(whole, f), rtol=1e-13, atol=1e-14), f
