@@ -65,10 +65,12 @@ class HVUDefenseVecEnv(VecEnv):
         render_mode: None or "rgb_array" (``render()`` shows engagement 0).
         layout_seed: start every engagement from this seed's layout (None: each its own).
         attacker_layouts: seeds of attacker layouts faced by ``layout_seed``'s defenders.
-        **kwargs: the environment keyword arguments of :func:`swarm_env.hvu_defense_v0.parallel_env`;
-            as there, ``compile`` is on by default (each decision of all B engagements one compiled
-            function, compiled at the first ``step`` for this B; ``compile=False`` or
-            ``SWARM_NO_COMPILE=1`` runs eagerly).
+        **kwargs: the environment keyword arguments of :func:`swarm_env.hvu_defense_v0.parallel_env`,
+            except that ``compile`` is *off* by default here: a batch of B engagements already
+            amortises the per-operator overhead that compiling removes (compiled, 1.2x at B = 256),
+            while a cold compile costs 1-2 minutes on a 2-core CPU, more than a short training
+            gains. ``compile=True`` compiles each decision of all B engagements as one function at
+            the first ``step`` (``SWARM_NO_COMPILE=1`` still wins).
     """
 
     def __init__(self, n_envs: int = 8, layout: str = "shared", seed: int | None = None,
@@ -80,6 +82,9 @@ class HVUDefenseVecEnv(VecEnv):
             raise ValueError(f"n_envs must be a positive int, got {n_envs!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        kwargs.setdefault("compile", False)  # see the docstring: eager unless asked
+        if kwargs["compile"] is None:
+            kwargs["compile"] = False
         self.config = make_config(**kwargs)
         sc = self.config.scenario
         if sc.n_steps % self.config.action_repeat:

@@ -58,7 +58,8 @@ def test_every_face_compiles_by_default_and_the_switches_turn_it_off(monkeypatch
     assert gym.make(ENV_ID).unwrapped.config.compile is True
     venvs = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync")
     assert all(e.unwrapped.config.compile for e in venvs.envs)
-    assert HVUDefenseVecEnv(2).config.compile is True
+    # the batched VecEnv amortises the operator overhead already: eager unless asked
+    assert HVUDefenseVecEnv(2).config.compile is False and HVUDefenseVecEnv(2, compile=True).config.compile is True
     assert parallel_env(compile=False).config.compile is False
     monkeypatch.setenv("SWARM_NO_COMPILE", "1")
     assert parallel_env().config.compile is False
