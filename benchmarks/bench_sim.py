@@ -128,6 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--scenario", default="paper_100v25")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="forward modes to time")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--backward-steps", type=int, default=20)
     ap.add_argument("--compiled", action="store_true", help="also time the torch.compile'd all-pairs kernel (P2)")
@@ -154,7 +155,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(hdr)
     print("-" * len(hdr))
     for b in args.batches:
-        for mode in MODES:
+        for mode in args.modes:
             t = bench_forward(sc, mode, b, args.repeats, dtype)
             rows.append({"mode": mode, "batch": b, "pass": "forward", "seconds_per_step": t,
                          "engagement_steps_per_s": b / t, "agent_steps_per_s": b * agents / t,

@@ -151,11 +151,18 @@ class Evaluation:
     log_hvu: torch.Tensor
 
 
+# Elements of one (chunk, N, N + M) pair block per torch thread. Measured (paper_100v25, P2, float32,
+# B = 1024, benchmarks/bench_sim.py's state, 2-core AMD EPYC with 512 KB L2 per core and a shared
+# 32 MB L3): 1 thread is fastest at 0.8-1.0M elements per chunk (64-83 engagements; 32 and 256 are
+# 10-15 % slower, 4-16 up to 4x slower: the ~100 operator calls per chunk then dominate); 2 threads
+# at 1.6-6M (128-512 engagements), 15 % faster than at 1M. The block is far larger than L2, so this
+# is a measured optimum between per-call overhead and L3 traffic, not a cache size.
+CHUNK_ELEMENTS_PER_THREAD = 1 << 20
+
+
 def _chunk_size(n: int, m: int) -> int:
-    # keep one (chunk, N, N + M) float block around 4 MB (the L2 cache of the 2-core machine we
-    # measured; 2^18..2^21 elements were within noise, 2^22 and up 2x slower) so the elementwise
-    # passes run in cache
-    return max(1, (1 << 20) // max(1, n * (n + m)))
+    """Engagements per chunk of the all-pairs kernel (see :data:`CHUNK_ELEMENTS_PER_THREAD`)."""
+    return max(1, CHUNK_ELEMENTS_PER_THREAD * max(1, torch.get_num_threads()) // max(1, n * (n + m)))
 
 
 INTERACTIONS = ("auto", "all_pairs", "neighbor")
@@ -304,13 +311,13 @@ def _evaluate_traced(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluati
 
 
 # Reusable scratch buffers for the kernel's pair-sized temporaries (CPU only). A fresh (chunk, N, K)
-# tensor is a new multi-megabyte allocation whose first write misses every cache level (and often
-# faults its pages in): on the 2-core machine we measured, ``x * x`` into a fresh 4 MB tensor took
-# 0.72 ms against 0.19 ms into a reused one, and the kernel's dozen such temporaries per chunk were
-# a third of its time. Each slot is one flat buffer per thread and dtype, grown to the largest
-# chunk seen and kept for the process (a few tens of MB at the default chunk size;
-# :func:`release_scratch` frees them). Nothing that leaves the kernel (outputs, tensors saved for
-# the backward) lives in a scratch buffer.
+# tensor is a multi-megabyte allocation whose first writes can miss the caches and fault pages in
+# (``x * x`` into a fresh 4 MB tensor: 0.72 ms, into a reused one: 0.19 ms, in isolation on the
+# 2-core machine we measured); inside the kernel glibc mostly hands the same blocks back, and the
+# buffers gained 0-10 % (A/B in one process). Each slot is one flat buffer per thread and dtype,
+# grown to the largest chunk seen and kept for the process (a few tens of MB at the default chunk
+# size; :func:`release_scratch` frees them). Nothing that leaves the kernel (outputs, tensors saved
+# for the backward) lives in a scratch buffer.
 class _ScratchBuffers(threading.local):
     def __init__(self) -> None:
         self.flat: dict = {}
