@@ -297,6 +297,8 @@ def _evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
     """The all-pairs kernel on one chunk: :func:`_pair_forward`, through :class:`_PairKernel` when a
     gradient is needed (its hand-written backward saves three pair arrays instead of autograd's dozens)."""
     args = (x, s, h, c_att, c_def, e_att, e_def)
+    if torch.compiler.is_compiling():  # inside a compiled caller (the env's decision): the functional copy,
+        return _evaluate_traced(p, *args)  # since ``out=`` into strided views breaks (B > 1: fails) the graph
     if torch.is_grad_enabled() and any(t.requires_grad for t in args):
         return Evaluation(*_PairKernel.apply(p, *args))
     with torch.no_grad():

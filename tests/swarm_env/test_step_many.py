@@ -408,13 +408,18 @@ def test_vec_env_compile_matches_eager_across_auto_resets():
         venv.seed(5)
         rows = [venv.reset()]
         rng = np.random.default_rng(1)
-        for _ in range(25):  # 20 decisions to t_final: crosses the automatic resets
-            obs, rew, done, _ = venv.step(rng.uniform(-1, 1, (venv.num_envs, 3)).astype(np.float32))
-            rows.append((obs, rew, done))
+        with warnings.catch_warnings():  # compiled for real at B = 4: no fallback to eager
+            warnings.simplefilter("error", RuntimeWarning)
+            for _ in range(25):  # 20 decisions to t_final: crosses the automatic resets
+                obs, rew, done, _ = venv.step(rng.uniform(-1, 1, (venv.num_envs, 3)).astype(np.float32))
+                rows.append((obs, rew, done))
         outs.append(rows)
+    assert simulator._decisions["failed"] is None
     ref, got = outs
     np.testing.assert_allclose(got[0], ref[0])
     for (o_r, r_r, d_r), (o_g, r_g, d_g) in zip(ref[1:], got[1:]):
         np.testing.assert_array_equal(d_g, d_r)
         np.testing.assert_allclose(r_g, r_r, atol=1e-6)
-        np.testing.assert_allclose(o_g, o_r, rtol=1e-5, atol=1e-5)
+        # float32, fused and reordered by inductor, through 75 physics steps of a close fight: a few
+        # observation entries drift by ~6e-5 (measured); the P0 events and rewards above agree exactly
+        np.testing.assert_allclose(o_g, o_r, rtol=1e-3, atol=1e-3)
