@@ -31,15 +31,12 @@ register_name("random", lambda scenario: RandomController())  # uniform random a
 def _trained_policy(spec: str, scenario):
     """A ``swarm train`` run folder, or its ``policy.pt`` (or ``model.zip``: read as its sibling policy.pt);
     an ``algo: apg`` or ``algo: dagger`` run gives an :class:`~agents.apg.APGController`."""
-    import yaml
-
-    from .policy import PolicyController, is_run_folder
+    from .policy import PolicyController, is_run_folder, read_run_config
 
     p = Path(spec)
     if not p.exists() or not (p.suffix in (".zip", ".pt") or p.is_dir()) or not is_run_folder(p):
         return None
-    raw = yaml.safe_load(((p.parent if p.is_file() else p) / "config.yaml").read_text())
-    if isinstance(raw, dict) and isinstance(raw.get("train"), dict) and raw["train"].get("algo") in ("apg", "dagger"):
+    if read_run_config(p)[2].algo in ("apg", "dagger"):
         from .apg import APGController
 
         return APGController.load(p)

@@ -87,6 +87,7 @@ class APGController:
         self.residual, self.plan_lookahead = residual, plan_lookahead
         self.name = name
         self.base: Any = None
+        self.last_base: torch.Tensor | None = None  # the base's action at the last call
         self._spec: ObservationSpec | None = None
         self._a: torch.Tensor | None = None
         self._every, self._u_max, self._dt = 10, 1.0, 0.05
@@ -167,7 +168,8 @@ class APGController:
             self._a = self.policy(obs.to(p.dtype)).to(state.defender_pos.dtype)
         a = self._a
         if self.base is not None:
-            a = (a + self.base(state).to(a.dtype) / self._u_max).clamp(-1.0, 1.0)
+            self.last_base = self.base(state)  # read by train.dagger's recorder (the base runs once a step)
+            a = (a + self.last_base.to(a.dtype) / self._u_max).clamp(-1.0, 1.0)
         return a * self._u_max * state.defender_alive[..., None].to(a.dtype)
 
 

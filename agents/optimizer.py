@@ -71,7 +71,7 @@ import numpy as np
 import torch
 from scipy.optimize import lsq_linear, minimize
 
-from swarm_env import Rollout, Scenario, SimState, Simulator, initial_layout, layout_set, load_scenario
+from swarm_env import Rollout, Scenario, SimState, Simulator, layout_set, load_scenario
 from swarm_env.physics import log1mexp_of_log
 from swarm_env.rng import training_layout_seeds
 
@@ -288,8 +288,8 @@ class TrajectoryObjective:
         seeds = [int(layout_seed)] if attacker_layouts is None else [int(s) for s in attacker_layouts]
         if not seeds:
             raise ValueError("attacker_layouts: give at least one layout seed")
-        atts, dfd = layout_set(sc, layout_seed, seeds, dtype=torch.float64)
-        att = initial_layout(sc, layout_seed, dtype=torch.float64)[0]
+        both, dfd = layout_set(sc, layout_seed, [int(layout_seed), *seeds], dtype=torch.float64)
+        att, atts = both[0], both[1:]  # the nominal attackers, and the batch's
         sim = Simulator(sc, batch_size=len(seeds), seed=layout_seed, dtype=_DTYPES[_check_dtype(dtype)])
         state = sim.reset(attacker_pos=atts, defender_pos=dfd)
         self._setup(sim, state, order, w_attackers, w_defenders, objective, shared)

@@ -82,8 +82,7 @@ class HVUDefenseVecEnv(VecEnv):
             raise ValueError(f"n_envs must be a positive int, got {n_envs!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        kwargs.setdefault("compile", False)  # see the docstring: eager unless asked
-        if kwargs["compile"] is None:
+        if kwargs.get("compile") is None:  # see the docstring: eager unless asked
             kwargs["compile"] = False
         self.config = make_config(**kwargs)
         sc = self.config.scenario

@@ -88,9 +88,8 @@ class DaggerRecorder:
     def __call__(self, state: SimState) -> torch.Tensor:
         k = int(state.step.max())
         u_t = self.teacher(state)
-        base = self.student.base
-        u_b = base(state).to(u_t.dtype) if base is not None else torch.zeros_like(u_t)
         u_s = self.student(state)
+        u_b = self.student.last_base.to(u_t.dtype) if self.student.base is not None else torch.zeros_like(u_t)
         if k % self._every == 0:
             self._close()
             self.obs.append(self.student.observe(state).detach().float())
