@@ -45,10 +45,11 @@ def _steps_for(b: int) -> int:
     return max(5, min(200, 12800 // b))
 
 
-def bench_forward(sc, mode: str, b: int, repeats: int, dtype) -> float:
+def bench_forward(sc, mode: str, b: int, repeats: int, dtype, into: int = 400) -> float:
     sim = Simulator(sc, b, seed=0, mode=mode, dtype=dtype)
     sim.reset()
-    sim.rollout(n_steps=400)  # into the engagement: the swarm meets the defenders
+    with torch.no_grad():
+        sim.rollout(n_steps=into)  # the window's start (see --into)
     steps = _steps_for(b)
     start = sim.state
 
@@ -60,12 +61,12 @@ def bench_forward(sc, mode: str, b: int, repeats: int, dtype) -> float:
     return _best(run, repeats) / steps
 
 
-def bench_backward(sc, b: int, repeats: int, dtype, steps: int) -> tuple[float, float]:
+def bench_backward(sc, b: int, repeats: int, dtype, steps: int, into: int = 400) -> tuple[float, float]:
     """(seconds per step forward with graph, seconds per step forward + backward) in P2."""
     sim = Simulator(sc, b, seed=0, mode="P2", dtype=dtype)
     sim.reset()
     with torch.no_grad():
-        sim.rollout(n_steps=400)
+        sim.rollout(n_steps=into)
     start = sim.state
     traj0 = start.defender_pos[None].expand(steps + 1, -1, -1, -1).clone()
 
@@ -123,6 +124,37 @@ def bench_reference(sc, repeats: int) -> float:
     return _best(run, repeats) / steps
 
 
+def bench_batch(sc, b: int, args, dtype, np_step: float, agents: int, into: int) -> list[dict]:
+    """The rows of one batch size in one window: each mode's forward, P2's forward + backward."""
+    rows = []
+
+    def row(mode: str, kind: str, t: float, **extra) -> dict:
+        r = {"mode": mode, "batch": b, "into": into, "pass": kind, "seconds_per_step": t,
+             "engagement_steps_per_s": b / t, "agent_steps_per_s": b * agents / t,
+             "speedup_vs_numpy": b * np_step / t, **extra}
+        rows.append(r)
+        print(f"{mode:<5} {b:>5} {kind:<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} "
+              f"{r['speedup_vs_numpy']:>9.1f}", end="")
+        return r
+
+    for mode in args.modes:
+        row(mode, "forward", bench_forward(sc, mode, b, args.repeats, dtype, into))
+        print()
+    if args.compiled:  # the same kernel through torch.compile (scenario field compile_kernel)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t = bench_forward(sc.replace(compile_kernel=True), "P2", b, args.repeats, dtype, into)
+        row("P2", "fwd-jit", t)
+        print("   (torch.compile of the all-pairs kernel)")
+    steps = args.backward_steps if b < 1024 else max(5, args.backward_steps // 2)
+    f, fb = bench_backward(sc, b, max(1, args.repeats - 1), dtype, steps, into)
+    row("P2", "fwd+bwd", fb, backward_over_forward_with_graph=fb / f)
+    print(f"   (fwd+bwd / fwd = {fb / f:.2f})")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper_100v25")
@@ -131,6 +163,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="forward modes to time")
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--backward-steps", type=int, default=20)
+    ap.add_argument("--into", type=int, nargs="+", default=[400, 650],
+                    help="window starts (steps into the engagement). paper_100v25: at 400 (t = 20 s) the swarm "
+                         "is still ~12 from the defenders (no pair within either damage kernel's range); at 650 "
+                         "it is among them (a third of the attacker-defender pairs within range)")
     ap.add_argument("--compiled", action="store_true", help="also time the torch.compile'd all-pairs kernel (P2)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own, all cores)")
     ap.add_argument("--out", default="benchmarks/results/bench_sim.json")
@@ -140,8 +176,11 @@ def main(argv: list[str] | None = None) -> dict:
     sc = load_scenario(args.scenario)
     dtype = getattr(torch, args.dtype)
     agents = sc.n_attackers + sc.n_defenders
+    from swarm_env import physics
+
+    kernel = "native (swarm_env.native)" if physics.native_kernel_active(torch.empty(0, dtype=dtype)) else "torch"
     print(f"{sc.name}: N={sc.n_attackers}, M={sc.n_defenders}, {args.dtype}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}")
+          f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}, pair kernel: {kernel}")
     worst = check_against_reference(sc.replace(mode="P2"), steps=10, into=400)
     if worst > 1e-9:
         raise SystemExit(f"the NumPy peer disagrees with swarm_env.reference (relative {worst:.1e})")
@@ -154,35 +193,11 @@ def main(argv: list[str] | None = None) -> dict:
     hdr = f"{'mode':<5} {'B':>5} {'pass':<8} {'engagement-steps/s':>19} {'agent-steps/s':>15} {'x NumPy':>9}"
     print(hdr)
     print("-" * len(hdr))
-    for b in args.batches:
-        for mode in args.modes:
-            t = bench_forward(sc, mode, b, args.repeats, dtype)
-            rows.append({"mode": mode, "batch": b, "pass": "forward", "seconds_per_step": t,
-                         "engagement_steps_per_s": b / t, "agent_steps_per_s": b * agents / t,
-                         "speedup_vs_numpy": b * np_step / t})
-            r = rows[-1]
-            print(f"{mode:<5} {b:>5} {'forward':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} {r['speedup_vs_numpy']:>9.1f}")
-        if args.compiled:  # the same kernel through torch.compile (scenario field compile_kernel)
-            import warnings
-
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                t = bench_forward(sc.replace(compile_kernel=True), "P2", b, args.repeats, dtype)
-            rows.append({"mode": "P2", "batch": b, "pass": "fwd-jit", "seconds_per_step": t,
-                         "engagement_steps_per_s": b / t, "agent_steps_per_s": b * agents / t,
-                         "speedup_vs_numpy": b * np_step / t})
-            r = rows[-1]
-            print(f"{'P2':<5} {b:>5} {'fwd-jit':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} "
-                  f"{r['speedup_vs_numpy']:>9.1f}   (torch.compile of the all-pairs kernel)")
-        steps = args.backward_steps if b < 1024 else max(5, args.backward_steps // 2)
-        f, fb = bench_backward(sc, b, max(1, args.repeats - 1), dtype, steps)
-        rows.append({"mode": "P2", "batch": b, "pass": "fwd+bwd", "seconds_per_step": fb,
-                     "engagement_steps_per_s": b / fb, "agent_steps_per_s": b * agents / fb,
-                     "speedup_vs_numpy": b * np_step / fb, "backward_over_forward_with_graph": fb / f})
-        r = rows[-1]
-        print(f"{'P2':<5} {b:>5} {'fwd+bwd':<8} {r['engagement_steps_per_s']:>19,.0f} {r['agent_steps_per_s']:>15,.0f} "
-              f"{r['speedup_vs_numpy']:>9.1f}   (fwd+bwd / fwd = {fb / f:.2f})")
-    result = {"scenario": sc.name, "dtype": args.dtype, "torch": torch.__version__, "threads": torch.get_num_threads(),
+    for into in args.into:
+        print(f"window: steps {into}-")
+        for b in args.batches:
+            rows += bench_batch(sc, b, args, dtype, np_step, agents, into)
+    result = {"scenario": sc.name, "dtype": args.dtype, "pair_kernel": kernel, "torch": torch.__version__, "threads": torch.get_num_threads(),
               "numpy_engagement_steps_per_s": 1 / np_step,
               "numpy_peer": "benchmarks/numpy_peer.py", "reference_engagement_steps_per_s": 1 / ref_step, "rows": rows}
     out = Path(args.out)

@@ -38,9 +38,11 @@ __all__ = [
     "log1mexp_of_log",
     "log_hazards",
     "log_pair_hazard",
+    "native_kernel_active",
     "release_scratch",
     "resolve_interaction",
     "saturate",
+    "use_native_kernel",
 ]
 
 _SQRT2 = math.sqrt(2.0)
@@ -250,7 +252,8 @@ def evaluate_all_pairs(
         c_att, c_def: (B, N), (B, M) force weights c of the interacting agents (mode rule).
         e_att, e_def: (B, N), (B, M) shooter weights e (mode rule).
     """
-    step = _chunk_size(x.shape[1], s.shape[1])
+    # the native kernel streams engagement by engagement: no chunks (and one thread start per call)
+    step = x.shape[0] if _kernel_fn is None and _native_ok(x) else _chunk_size(x.shape[1], s.shape[1])
     fn = _evaluate if _kernel_fn is None else _kernel_fn
     return _in_chunks(lambda k, *args: fn(p, *args), step, x, s, h, c_att, c_def, e_att, e_def)
 
@@ -293,13 +296,45 @@ def _pair_weights(r2: torch.Tensor, r_min_sq: float, cutoff_sq: float, r_zero: f
     return _neg_pair_weights(r2, r_min_sq, cutoff_sq, r_zero).neg_()
 
 
+# The fused C kernel (:mod:`swarm_env.native`) replaces the torch kernel below on CPU in float32 and
+# float64 whenever it could be built; :func:`use_native_kernel` switches it off (the tests compare
+# the two), as does SWARM_NO_NATIVE=1 before the first evaluation.
+_NATIVE = {"enabled": True}
+
+
+def use_native_kernel(enabled: bool) -> bool:
+    """Use the native kernel where it is available (True, the default) or always the torch kernel;
+    returns the previous setting."""
+    old, _NATIVE["enabled"] = _NATIVE["enabled"], bool(enabled)
+    return old
+
+
+def native_kernel_active(x: torch.Tensor | None = None) -> bool:
+    """Whether evaluations (of tensors like ``x``: CPU, float32 or float64) run the native kernel."""
+    return _native_ok(x if x is not None else torch.empty(0))
+
+
+def _native_ok(x: torch.Tensor) -> bool:
+    if not _NATIVE["enabled"] or x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64):
+        return False
+    from . import native
+
+    return native.available()
+
+
 def _evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
-    """The all-pairs kernel on one chunk: :func:`_pair_forward`, through :class:`_PairKernel` when a
-    gradient is needed (its hand-written backward saves three pair arrays instead of autograd's dozens)."""
+    """The all-pairs kernel on one chunk: the native kernel (:mod:`swarm_env.native`) where it is in
+    use, else :func:`_pair_forward`, through :class:`_PairKernel` when a gradient is needed (its
+    hand-written backward saves three pair arrays instead of autograd's dozens)."""
     args = (x, s, h, c_att, c_def, e_att, e_def)
     if torch.compiler.is_compiling():  # inside a compiled caller (the env's decision): the functional copy,
         return _evaluate_traced(p, *args)  # since ``out=`` into strided views breaks (B > 1: fails) the graph
-    if torch.is_grad_enabled() and any(t.requires_grad for t in args):
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in args)
+    if _native_ok(x) and all(t.dtype == x.dtype and t.device == x.device for t in args):
+        from . import native
+
+        return Evaluation(*(native.PairKernel.apply(p, *args) if grad else native.forward(p, *args)))
+    if grad:
         return Evaluation(*_PairKernel.apply(p, *args))
     with torch.no_grad():
         return Evaluation(*_pair_forward(p, *args)[0])

@@ -160,7 +160,18 @@ def test_batched_kernel_matches_reference_forces(n, m, seed):
     np.testing.assert_allclose(ev.force[0].numpy(), ref, rtol=1e-9, atol=1e-9)
 
 
-# -- the fused all-pairs kernel: hand-written backward, scratch buffers, chunks -----------------
+# -- the torch all-pairs kernel: hand-written backward, scratch buffers, chunks ------------------
+# (the native C kernel replaces it where it builds: tests/swarm_env/test_native.py checks the two
+# against each other; these tests run the torch kernel itself)
+@pytest.fixture
+def torch_kernel():
+    from swarm_env import physics
+
+    old = physics.use_native_kernel(False)
+    yield
+    physics.use_native_kernel(old)
+
+
 def _kernel_args(n: int, m: int, b: int, dtype=D64, seed: int = 0):
     """A configuration with every regime: a pair inside r_min (clamped), pairs beyond the cut-offs
     and with capped damage kernels, weights in (0, 1)."""
@@ -175,7 +186,7 @@ def _kernel_args(n: int, m: int, b: int, dtype=D64, seed: int = 0):
     return Params.from_scenario(sc), x, s, h, *w
 
 
-def test_pair_kernel_gradcheck():
+def test_pair_kernel_gradcheck(torch_kernel):
     from swarm_env.physics import evaluate_all_pairs
 
     p, *args = _kernel_args(6, 3, 2)
@@ -188,7 +199,7 @@ def test_pair_kernel_gradcheck():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, D64])
-def test_pair_kernel_backward_equals_autograd_of_the_traced_kernel(dtype):
+def test_pair_kernel_backward_equals_autograd_of_the_traced_kernel(dtype, torch_kernel):
     from swarm_env.physics import _pair_forward_traced, evaluate_all_pairs
 
     p, *args = _kernel_args(30, 8, 3, dtype)
@@ -205,7 +216,7 @@ def test_pair_kernel_backward_equals_autograd_of_the_traced_kernel(dtype):
         assert torch.allclose(a, b, rtol=tol, atol=tol * float(b.abs().max())), float((a - b).abs().max())
 
 
-def test_traced_kernel_matches_eager():
+def test_traced_kernel_matches_eager(torch_kernel):
     from swarm_env.physics import _pair_forward_traced, evaluate_all_pairs
 
     p, *args = _kernel_args(30, 8, 3)
@@ -214,7 +225,7 @@ def test_traced_kernel_matches_eager():
         assert torch.allclose(got, getattr(ref, f), rtol=1e-12, atol=1e-13), f
 
 
-def test_pair_kernel_scratch_never_aliases_results():
+def test_pair_kernel_scratch_never_aliases_results(torch_kernel):
     from swarm_env import physics
 
     for dtype in (torch.float32, D64):
@@ -232,7 +243,7 @@ def test_pair_kernel_scratch_never_aliases_results():
         assert torch.equal(again.force, first.force) and torch.equal(again.log_hvu, first.log_hvu)
 
 
-def test_chunked_kernel_equals_one_chunk(monkeypatch):
+def test_chunked_kernel_equals_one_chunk(monkeypatch, torch_kernel):
     from swarm_env import physics
 
     p, *args = _kernel_args(12, 4, 7)
