@@ -19,11 +19,12 @@
  * weights, so every pair loop runs in whole vectors and they add nothing. The HVU (leader pull and
  * the attackers' fire on it) is one loop over the attackers, vectorised over them.
  *
- * Most rows never reach a damage kernel: before contact and after the swarm has passed, attacker i
- * is beyond the cap of both kernels (Phi = erfc(cap)) for every defender. Each row therefore first
- * finds its smallest r^2 to the defenders (a cheap pass) and, when that is beyond both caps, runs a
- * variant of the loop with Phi = erfc(cap) and Phi' = 0 written in, which is what the full loop
- * computes there (to the rounding of one erfc(cap) ~ 1e-29): no erfc and no exp in far rows. */
+ * Most rows never reach a defender: before contact and after the swarm has passed, attacker i is
+ * beyond the repulsion's cut-off and beyond the cap of both damage kernels (Phi = erfc(cap),
+ * Phi' = 0) for every defender. Each row therefore first finds its smallest r^2 to the defenders (a
+ * cheap pass); a far row's defender terms are then the same for every pair: no repulsion, a damage
+ * factor log1p(w erfc(cap)) per pair and no position gradient, summed in closed form per
+ * engagement (what the pair loop computes there, up to the order of the float additions). */
 
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
@@ -50,24 +51,25 @@ static FN(Prm) FN(load_prm)(const double *v) {
 #define LOG1P_SERIES(t) ((t) * ((REAL)1 + (t) * ((REAL)-0.5 + (t) * ((REAL)(1.0 / 3.0) - (REAL)0.25 * (t)))))
 
 /* Work space of one engagement. na = PAD(N) attackers then nd = PAD(M) defenders: positions yx,
- * yy, yz and force weights aw (na + nd each), the defenders' shooter terms wd (nd), the squared
- * distances of one row r2k (nd); per attacker (na each) the HVU terms hx, hy, hz, hw; acc: the
- * forward's damage arguments and column sums, the backward's gradient accumulators. */
+ * yy, yz and force weights aw (na + nd each), the defenders' shooter terms wd (nd); per attacker
+ * (na each) the HVU terms hx, hy, hz, hw; acc: the forward's damage terms and column sums, the
+ * backward's gradient accumulators. */
 typedef struct {
     int64_t na, nd;
-    REAL *yx, *yy, *yz, *aw, *wd, *r2k, *hx, *hy, *hz, *hw, *acc;
+    REAL *yx, *yy, *yz, *aw, *wd, *hx, *hy, *hz, *hw, *acc;
 } FN(Work);
 
 static size_t FN(work_size)(int64_t n, int64_t m) {
     const int64_t na = PAD(n), nd = PAD(m), kk = na + nd;
-    return (size_t)(4 * kk + 2 * nd + 4 * na + 4 * kk + 3 * nd + 3 * na + LANES); /* fields, then acc (backward) */
+    /* fields, then acc at its larger (backward) use: gy (3 kk), ga (kk), gwd, gl (nd each), gF (3 na) */
+    return (size_t)(4 * kk + nd + 4 * na + 4 * kk + 2 * nd + 3 * na + LANES);
 }
 
 static FN(Work) FN(work_at)(REAL *buf, int64_t n, int64_t m) {
     const int64_t na = PAD(n), nd = PAD(m), kk = na + nd;
-    FN(Work) w = {na, nd, buf, buf + kk, buf + 2 * kk, buf + 3 * kk, buf + 4 * kk, buf + 4 * kk + nd,
-                  buf + 4 * kk + 2 * nd, buf + 4 * kk + 2 * nd + na, buf + 4 * kk + 2 * nd + 2 * na,
-                  buf + 4 * kk + 2 * nd + 3 * na, buf + 4 * kk + 2 * nd + 4 * na};
+    REAL *h = buf + 4 * kk + nd;
+    FN(Work) w = {na, nd, buf, buf + kk, buf + 2 * kk, buf + 3 * kk, buf + 4 * kk, h, h + na, h + 2 * na, h + 3 * na,
+                  h + 4 * na};
     return w;
 }
 
@@ -89,18 +91,26 @@ static void FN(gather)(const FN(Prm) *q, int64_t n, int64_t m, const REAL *x, co
     (void)h;
 }
 
-/* the smallest squared distance from attacker i to a defender, and every r^2 of the row into r2k */
+/* the smallest squared distance from attacker i to a defender */
 static inline REAL FN(row_r2)(int64_t nd, REAL xi, REAL yi, REAL zi, const REAL *restrict sx, const REAL *restrict sy,
-                              const REAL *restrict sz, REAL *restrict r2k) {
+                              const REAL *restrict sz) {
     REAL lo = FAR * FAR;
     for (int64_t k = 0; k < nd; k++) {
         const REAL dx = xi - sx[k], dy = yi - sy[k], dz = zi - sz[k];
         const REAL r2 = dx * dx + dy * dy + dz * dz;
-        r2k[k] = r2;
         lo = r2 < lo ? r2 : lo;
     }
     return lo;
 }
+
+/* r^2 beyond which a pair has no repulsion (r >= s0) and both damage kernels are capped
+ * (r^2 kernel >= cap), with a relative margin against rounding at the boundary */
+static inline REAL FN(far_sq)(const FN(Prm) *q) {
+    const REAL cap2 = q->cap / (q->kern_d < q->kern_a ? q->kern_d : q->kern_a);
+    return (cap2 > q->s0_sq ? cap2 : q->s0_sq) * (REAL)1.0001;
+}
+
+static inline REAL FN(log1p_)(REAL t, int series) { return series ? LOG1P_SERIES(t) : LOG1P(t); }
 
 /* ---- forward -------------------------------------------------------------------------------- */
 /* attacker i against the attackers: the cohesion. j = i has x_i - y_j = 0 exactly, so it adds 0. */
@@ -120,22 +130,21 @@ static inline void FN(att_fwd)(int64_t na, REAL xi, REAL yi, REAL zi, const REAL
 
 /* attacker i against the defenders: the repulsion into f; the damage terms t of both kernels, the
  * defenders' fire on i (t_d, summed into la) and i's fire on each defender (t_a, into ld[k]).
- * ``series`` and ``far`` are constants at each call, so the compiler makes one loop per variant;
- * far: every pair is beyond both caps (Phi = ecap). */
+ * ``series`` is a constant at each call, so the compiler makes one loop per variant. */
 static inline void FN(def_fwd)(int64_t nd, REAL xi, REAL yi, REAL zi, const REAL *restrict sx,
                                const REAL *restrict sy, const REAL *restrict sz, const REAL *restrict as,
-                               const REAL *restrict wd, const REAL *restrict r2k, REAL *restrict td,
+                               const REAL *restrict wd, REAL *restrict td,
                                REAL *restrict ta, REAL *restrict ld, REAL rmin2, REAL s0_sq, REAL s0, REAL kd, REAL ka,
-                               REAL cap, REAL ecap, REAL wa, int series, int far, REAL *f, REAL *la_) {
+                               REAL cap, REAL wa, int series, REAL *f, REAL *la_) {
     REAL fx = 0, fy = 0, fz = 0, la = 0;
     for (int64_t k = 0; k < nd; k++) {
         const REAL dx = xi - sx[k], dy = yi - sy[k], dz = zi - sz[k];
-        const REAL r2 = r2k[k];
+        const REAL r2 = dx * dx + dy * dy + dz * dz;
         const REAL v = (REAL)1 / SQRT(r2 < rmin2 ? rmin2 : r2), v2 = v * v;
         const REAL c = r2 >= s0_sq ? (REAL)0 : as[k] * v2 * ((REAL)1 - s0 * v);
         fx += c * dx; fy += c * dy; fz += c * dz;
         const REAL zd = r2 * kd < cap ? r2 * kd : cap, za = r2 * ka < cap ? r2 * ka : cap;
-        const REAL t_d = wd[k] * (far ? ecap : ERFC(zd)), t_a = wa * (far ? ecap : ERFC(za));
+        const REAL t_d = wd[k] * ERFC(zd), t_a = wa * ERFC(za);
         if (series) {
             la += LOG1P_SERIES(t_d);
             ld[k] += LOG1P_SERIES(t_a);
@@ -177,29 +186,35 @@ static void FN(forward_one)(const FN(Prm) *q, int64_t n, int64_t m, const REAL *
     const REAL *sx = w->yx + na, *sy = w->yy + na, *sz = w->yz + na, *as = w->aw + na;
     REAL *restrict ld = w->acc, *restrict td = ld + nd, *restrict ta = td + nd;
     const REAL rmin2 = q->r_min_sq, kd = q->kern_d, ka = q->kern_a, cap = q->cap, ecap = ERFC(q->cap);
-    /* beyond both caps: r^2 kernel >= cap for both kernels (a relative margin against rounding) */
-    const REAL far2 = cap / (kd < ka ? kd : ka) * (REAL)1.0001;
+    const REAL far2 = FN(far_sq)(q);
     for (int64_t k = 0; k < nd; k++) ld[k] = 0;
     if (q->series)
         *log_hvu = FN(hvu_fwd)(n, w->yx, w->yy, w->yz, ea, h, w->hx, w->hy, w->hz, rmin2, q->k_leader, ka, cap, q->la_dt, 1);
     else
         *log_hvu = FN(hvu_fwd)(n, w->yx, w->yy, w->yz, ea, h, w->hx, w->hy, w->hz, rmin2, q->k_leader, ka, cap, q->la_dt, 0);
+    /* a far row's damage: la = sum_k log1p(wd_k ecap) (the same for every far row), and each
+     * defender's log1p(wa_i ecap) summed over the far rows into ld_far */
+    REAL la_far = 0, ld_far = 0;
+    for (int64_t k = 0; k < m; k++) la_far += FN(log1p_)(w->wd[k] * ecap, q->series);
     for (int64_t i = 0; i < n; i++) {
         const REAL xi = x[3 * i], yi = x[3 * i + 1], zi = x[3 * i + 2];
         REAL f[3] = {w->hx[i], w->hy[i], w->hz[i]};
         FN(att_fwd)(na, xi, yi, zi, w->yx, w->yy, w->yz, w->aw, rmin2, q->d1_sq, q->d0, f);
-        const int far = FN(row_r2)(nd, xi, yi, zi, sx, sy, sz, w->r2k) >= far2;
         const REAL wa = -q->la_dt * ea[i];
         REAL la = 0;
-#define DEF_FWD(series, far) FN(def_fwd)(nd, xi, yi, zi, sx, sy, sz, as, w->wd, w->r2k, td, ta, ld, rmin2, q->s0_sq, \
-                                         q->s0, kd, ka, cap, ecap, wa, series, far, f, &la)
-        if (q->series) { if (far) DEF_FWD(1, 1); else DEF_FWD(1, 0); }
-        else { if (far) DEF_FWD(0, 1); else DEF_FWD(0, 0); }
-#undef DEF_FWD
+        if (FN(row_r2)(nd, xi, yi, zi, sx, sy, sz) >= far2) {
+            la = la_far;
+            ld_far += FN(log1p_)(wa * ecap, q->series);
+        } else if (q->series)
+            FN(def_fwd)(nd, xi, yi, zi, sx, sy, sz, as, w->wd, td, ta, ld, rmin2, q->s0_sq, q->s0, kd, ka, cap, wa, 1, f,
+                        &la);
+        else
+            FN(def_fwd)(nd, xi, yi, zi, sx, sy, sz, as, w->wd, td, ta, ld, rmin2, q->s0_sq, q->s0, kd, ka, cap, wa, 0, f,
+                        &la);
         force[3 * i] = f[0]; force[3 * i + 1] = f[1]; force[3 * i + 2] = f[2];
         log_att[i] = la;
     }
-    for (int64_t k = 0; k < m; k++) log_def[k] = ld[k];
+    for (int64_t k = 0; k < m; k++) log_def[k] = ld[k] + ld_far;
 }
 
 /* ---- backward ------------------------------------------------------------------------------- *
@@ -245,18 +260,17 @@ static inline void FN(att_bwd)(int64_t i, int64_t na, REAL xi, REAL yi, REAL zi,
     *gai += sa;
 }
 
-/* far: every pair of the row beyond both caps (Phi = ecap, Phi' = 0), a constant at each call */
 static inline void FN(def_bwd)(int64_t nd, REAL xi, REAL yi, REAL zi, REAL gfx, REAL gfy, REAL gfz,
                                const REAL *restrict sx, const REAL *restrict sy, const REAL *restrict sz,
                                const REAL *restrict as, const REAL *restrict wd, const REAL *restrict gld,
-                               const REAL *restrict r2k, REAL *restrict gsx, REAL *restrict gsy, REAL *restrict gsz,
+                               REAL *restrict gsx, REAL *restrict gsy, REAL *restrict gsz,
                                REAL *restrict gas, REAL *restrict gwd, REAL rmin2, REAL s0, REAL s0_sq, REAL kd,
-                               REAL ka, REAL cap, REAL ecap, REAL wa, REAL g_la, int far, REAL *g, REAL *gwa_) {
+                               REAL ka, REAL cap, REAL wa, REAL g_la, REAL *g, REAL *gwa_) {
     const REAL dkd = (REAL)-SQRT_PI_2 * kd, dka = (REAL)-SQRT_PI_2 * ka;
     REAL ax = 0, ay = 0, az = 0, gwa = 0;
     for (int64_t k = 0; k < nd; k++) {
         const REAL dx = xi - sx[k], dy = yi - sy[k], dz = zi - sz[k];
-        const REAL r2 = r2k[k];
+        const REAL r2 = dx * dx + dy * dy + dz * dz;
         const REAL v = (REAL)1 / SQRT(r2 < rmin2 ? rmin2 : r2), v2 = v * v;
         const int in = r2 < s0_sq;
         const REAL p = in ? v2 * ((REAL)1 - s0 * v) : (REAL)0;
@@ -267,12 +281,12 @@ static inline void FN(def_bwd)(int64_t nd, REAL xi, REAL yi, REAL zi, REAL gfx, 
         const REAL zdr = r2 * kd, zar = r2 * ka;
         const REAL zd = zdr < cap ? zdr : cap, za = zar < cap ? zar : cap;
         REAL ezd = 0, eza = 0; /* exp(-z^2), shared by Phi and Phi' */
-        const REAL phd = far ? ecap : ERFC_EXP(zd, &ezd), pha = far ? ecap : ERFC_EXP(za, &eza);
+        const REAL phd = ERFC_EXP(zd, &ezd), pha = ERFC_EXP(za, &eza);
         const REAL rd = g_la / ((REAL)1 + wd[k] * phd), ra = gld[k] / ((REAL)1 + wa * pha);
         gwd[k] += rd * phd;
         gwa += ra * pha;
-        const REAL ed_ = (far || zdr >= cap) ? (REAL)0 : dkd * ezd;
-        const REAL ea_ = (far || zar >= cap) ? (REAL)0 : dka * eza;
+        const REAL ed_ = zdr >= cap ? (REAL)0 : dkd * ezd;
+        const REAL ea_ = zar >= cap ? (REAL)0 : dka * eza;
         const REAL ap = as[k] * p, g2 = (REAL)2 * (as[k] * pp * gd + rd * wd[k] * ed_ + ra * wa * ea_);
         const REAL cx = ap * gfx + g2 * dx, cy = ap * gfy + g2 * dy, cz = ap * gfz + g2 * dz;
         ax += cx; ay += cy; az += cz;
@@ -320,9 +334,11 @@ static void FN(backward_one)(const FN(Prm) *q, int64_t n, int64_t m, const REAL 
     const REAL *sx = w->yx + na, *sy = w->yy + na, *sz = w->yz + na, *as = w->aw + na;
     REAL *gyx = w->acc, *gyy = gyx + kk, *gyz = gyy + kk, *ga = gyz + kk, *gwd = ga + kk, *gl = gwd + nd;
     const REAL rmin2 = q->r_min_sq, kd = q->kern_d, ka = q->kern_a, cap = q->cap, ecap = ERFC(q->cap);
-    const REAL far2 = cap / (kd < ka ? kd : ka) * (REAL)1.0001;
+    const REAL far2 = FN(far_sq)(q);
+    REAL gla_far = 0, gl_sum = 0; /* far rows: the sum of their g_la; the sum of the defenders' gL */
     for (int64_t j = 0; j < 4 * kk + nd; j++) gyx[j] = 0;
     for (int64_t k = 0; k < nd; k++) gl[k] = k < m ? gld[k] : (REAL)0;
+    for (int64_t k = 0; k < m; k++) gl_sum += gld[k];
     REAL *gfs = gl + nd; /* the attackers' gF as structure of arrays, padded with zeros */
     for (int64_t j = 0; j < na; j++)
         for (int c = 0; c < 3; c++) gfs[c * na + j] = j < n ? gF[3 * j + c] : (REAL)0;
@@ -335,12 +351,14 @@ static void FN(backward_one)(const FN(Prm) *q, int64_t n, int64_t m, const REAL 
         FN(att_bwd)(i, na, xi, yi, zi, gfx, gfy, gfz, w->aw[i], w->yx, w->yy, w->yz, w->aw, gfs, gfs + na,
                     gfs + 2 * na, gyx, gyy, gyz, ga, rmin2, q->d0, q->d1_sq, g, &gai);
         ga[i] += gai; /* every row i' < i has added its column i already; no later row touches it */
-        const int far = FN(row_r2)(nd, xi, yi, zi, sx, sy, sz, w->r2k) >= far2;
         const REAL wa = -q->la_dt * ea[i];
-#define DEF_BWD(far) FN(def_bwd)(nd, xi, yi, zi, gfx, gfy, gfz, sx, sy, sz, as, w->wd, gl, w->r2k, gyx + na, gyy + na, \
-                                 gyz + na, ga + na, gwd, rmin2, q->s0, q->s0_sq, kd, ka, cap, ecap, wa, gla[i], far, g, &gwa)
-        if (far) DEF_BWD(1); else DEF_BWD(0);
-#undef DEF_BWD
+        if (FN(row_r2)(nd, xi, yi, zi, sx, sy, sz) >= far2) {
+            /* far row: no position gradient; dL/dw of both kernels' constant factors */
+            gla_far += gla[i];
+            gwa += gl_sum * ecap / ((REAL)1 + wa * ecap);
+        } else
+            FN(def_bwd)(nd, xi, yi, zi, gfx, gfy, gfz, sx, sy, sz, as, w->wd, gl, gyx + na, gyy + na, gyz + na, ga + na,
+                        gwd, rmin2, q->s0, q->s0_sq, kd, ka, cap, wa, gla[i], g, &gwa);
         gx[3 * i] = g[0]; gx[3 * i + 1] = g[1]; gx[3 * i + 2] = g[2];
         gea[i] = gwa * -q->la_dt;
     }
@@ -351,7 +369,7 @@ static void FN(backward_one)(const FN(Prm) *q, int64_t n, int64_t m, const REAL 
     for (int64_t k = 0; k < m; k++) {
         gs[3 * k] = gyx[na + k]; gs[3 * k + 1] = gyy[na + k]; gs[3 * k + 2] = gyz[na + k];
         gcd[k] = ga[na + k] * -q->alpha_d;
-        ged[k] = gwd[k] * -q->ld_dt;
+        ged[k] = (gwd[k] + gla_far * ecap / ((REAL)1 + w->wd[k] * ecap)) * -q->ld_dt;
     }
 }
 
