@@ -27,6 +27,7 @@ __all__ = [
     "INTERACTIONS",
     "LOG_ZERO",
     "NEIGHBOR_MIN_AGENTS",
+    "NEIGHBOR_MIN_AGENTS_NATIVE",
     "Evaluation",
     "Params",
     "damage_cutoff_sq",
@@ -169,17 +170,22 @@ def _chunk_size(n: int, m: int) -> int:
 
 INTERACTIONS = ("auto", "all_pairs", "neighbor")
 # "auto" uses the neighbour path from this many agents (N + M) on; measured with
-# benchmarks/bench_scale.py on CPU, float32 (the two paths break even at a few hundred agents)
+# benchmarks/bench_scale.py on CPU, float32, B = 1, constant density: with the torch kernel the two
+# paths break even at a few hundred agents; the native kernel (no pair arrays) is faster than the
+# neighbour path up to N = 3,200 + M = 800 (2x) and even at N = 6,400 + M = 1,600 (1.0x).
 NEIGHBOR_MIN_AGENTS = 600
+NEIGHBOR_MIN_AGENTS_NATIVE = 8000
 NEIGHBOR_CHUNK_AGENTS = 25_000
 
 
-def resolve_interaction(interaction: str, n_agents: int) -> str:
-    """The path ("all_pairs" or "neighbor") that ``interaction`` selects for N + M agents."""
+def resolve_interaction(interaction: str, n_agents: int, like: torch.Tensor | None = None) -> str:
+    """The path ("all_pairs" or "neighbor") that ``interaction`` selects for N + M agents; ``like``
+    (a tensor of the simulation's dtype and device) lets "auto" take the native kernel's break-even."""
     if interaction not in INTERACTIONS:
         raise ValueError(f"interaction must be one of {INTERACTIONS}, got {interaction!r}")
     if interaction == "auto":
-        return "neighbor" if n_agents >= NEIGHBOR_MIN_AGENTS else "all_pairs"
+        native = like is not None and _native_ok(like)
+        return "neighbor" if n_agents >= (NEIGHBOR_MIN_AGENTS_NATIVE if native else NEIGHBOR_MIN_AGENTS) else "all_pairs"
     return interaction
 
 
@@ -211,7 +217,7 @@ def evaluate(
         neighbor_cache: a :class:`swarm_env.neighbors.NeighborLists` (Verlet lists reused
             across calls) for the neighbour path; None builds fresh lists.
     """
-    path = resolve_interaction(interaction, x.shape[1] + s.shape[1])
+    path = resolve_interaction(interaction, x.shape[1] + s.shape[1], x)
     if path == "neighbor":
         from .neighbors import evaluate_neighbors
 

@@ -305,3 +305,21 @@ def test_chunked_neighbour_batches_equal_one_chunk(monkeypatch):
     assert len(sim._neighbors._subs) == 3
     torch.testing.assert_close(chunked.attacker_pos, whole.attacker_pos, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(chunked.attacker_q, whole.attacker_q, rtol=1e-10, atol=1e-12)
+
+
+def test_auto_break_even_follows_the_pair_kernel():
+    from swarm_env import physics
+    from swarm_env.physics import NEIGHBOR_MIN_AGENTS_NATIVE, resolve_interaction
+
+    cpu32 = torch.empty(0)
+    n = NEIGHBOR_MIN_AGENTS
+    assert resolve_interaction("auto", n) == "neighbor"  # no tensor: the torch kernel's break-even
+    want = "all_pairs" if physics.native_kernel_active(cpu32) else "neighbor"
+    assert resolve_interaction("auto", n, cpu32) == want
+    assert resolve_interaction("auto", NEIGHBOR_MIN_AGENTS_NATIVE, cpu32) == "neighbor"
+    old = physics.use_native_kernel(False)
+    try:
+        assert resolve_interaction("auto", n, cpu32) == "neighbor"
+    finally:
+        physics.use_native_kernel(old)
+    assert resolve_interaction("all_pairs", 10**6, cpu32) == "all_pairs"
