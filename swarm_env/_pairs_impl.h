@@ -454,6 +454,10 @@ static int FN(run)(FN(Job) *proto, int64_t batch, int nthreads) {
         jobs[t].b1 = batch * (t + 1) / nthreads;
         jobs[t].status = 0;
     }
+    if (nthreads == 1) {
+        FN(run_job)(&jobs[0]); /* small batches (the environments' steps): no thread machinery at all */
+        return jobs[0].status;
+    }
 #ifdef _OPENMP
     /* torch's own OpenMP pool (the one libgomp.so.1 of the process): no second set of threads
      * competing with torch's, which spin for a while after each of torch's parallel regions */

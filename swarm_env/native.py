@@ -66,6 +66,13 @@ def cache_dir() -> Path:
     return Path(base) / "swarm_env" / "native"
 
 
+def _user() -> str:
+    try:
+        return str(os.getuid())
+    except AttributeError:  # Windows
+        return os.environ.get("USERNAME", "user")
+
+
 def _compiler() -> str | None:
     cc = os.environ.get("CC")
     if cc:
@@ -114,11 +121,20 @@ def build() -> Path:
                  _cpu_signature().encode(), str(_ABI).encode(), platform.platform().encode()):
         key.update(part)
         key.update(b"\0")
+    name = f"pairs-{key.hexdigest()[:20]}{'.dll' if os.name == 'nt' else '.so'}"
     out_dir = cache_dir()
-    lib = out_dir / f"pairs-{key.hexdigest()[:20]}{'.dll' if os.name == 'nt' else '.so'}"
-    if lib.exists():
-        return lib
-    out_dir.mkdir(parents=True, exist_ok=True)
+    for d in (out_dir, Path(tempfile.gettempdir()) / f"swarm_env-native-{_user()}"):
+        if (d / name).exists():
+            return d / name
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if not os.access(out_dir, os.W_OK):
+            raise PermissionError(f"{out_dir} is not writable")
+    except OSError as e:  # a read-only home: a private folder under the temp directory
+        log.info("swarm_env: %s; building the native kernel under the temp directory", e)
+        out_dir = Path(tempfile.gettempdir()) / f"swarm_env-native-{_user()}"
+        out_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+    lib = out_dir / name
     with tempfile.TemporaryDirectory(prefix="swarm-native-") as tmp:
         for name, data in src.items():
             Path(tmp, name).write_bytes(data)

@@ -223,3 +223,12 @@ def test_a_compiler_here_means_the_kernel_is_in_use():
     assert native.status() == "in use"
     assert physics.native_kernel_active(torch.empty(0)) and physics.native_kernel_active(torch.empty(0, dtype=D64))
     assert not physics.native_kernel_active(torch.empty(0, dtype=torch.float16))
+
+
+def test_an_unusable_cache_folder_builds_under_the_temp_directory(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")  # the cache cannot be created below a file (not even by root)
+    r = _run("from swarm_env import native; print(native.build(), native.status())",
+             SWARM_NATIVE_CACHE=str(blocker / "cache"))
+    assert r.returncode == 0, r.stderr
+    assert "swarm_env-native-" in r.stdout and r.stdout.strip().endswith("in use")
