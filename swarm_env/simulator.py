@@ -34,6 +34,7 @@ Readings of MODEL.md taken here (also in the README):
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -806,6 +807,30 @@ def _decision_function(params: Params, mode: str, dtype: torch.dtype, n_attacker
     return types.FunctionType(code, decision.__globals__, tag, decision.__defaults__, decision.__closure__)
 
 
+@functools.lru_cache(maxsize=256)
+def _contiguous_strides(shape: tuple[int, ...]) -> tuple[int, ...]:
+    strides, step = [], 1
+    for d in reversed(shape):
+        strides.append(step)
+        step *= max(d, 1)
+    return tuple(reversed(strides))
+
+
+class _CanonicalStrides:
+    """A ``torch.compile``'d decision called with every argument in the strides of a fresh contiguous
+    tensor: Dynamo guards on strides, size-1 dimensions included, and the decision's own outputs
+    (views of wider buffers, such as ``log_def`` of the (B, M + 1) defender columns; at B = 1
+    "contiguous" but with another stride) and the reset's evaluation differ there, which recompiled
+    the function at the second decision (2 s with a warm cache, a whole compilation with a cold one)."""
+
+    def __init__(self, fn) -> None:
+        self.fn = fn
+
+    def __call__(self, *args: torch.Tensor):
+        return self.fn(*(a if a.stride() == _contiguous_strides(tuple(a.shape))
+                         else a.clone(memory_format=torch.contiguous_format) for a in args))
+
+
 def _decision_fallback(reason: str) -> None:
     _decisions["failed"] = reason
     warnings.warn(f"torch.compile of the decision step (Simulator.step_many) is unavailable ({reason}); "
@@ -846,9 +871,9 @@ def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Te
         what = f"the decision step ({n} physics steps, batch {sim.batch_size}, {sim.mode})"
         with compiled_mod.cache_scope(), compiled_mod.slow_compile_notice(what):
             for i, options in enumerate(tries):
-                fn = torch.compile(_decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers,
-                                                      sim.n_defenders, n, readout),
-                                   fullgraph=True, dynamic=False, options=options)
+                fn = _CanonicalStrides(torch.compile(_decision_function(sim.params, sim.mode, sim.dtype,
+                                                                        sim.n_attackers, sim.n_defenders, n, readout),
+                                                     fullgraph=True, dynamic=False, options=options))
                 try:
                     out = fn(*args)
                     break

@@ -194,3 +194,25 @@ def test_compilation_sees_the_cache_directory(monkeypatch, tmp_path):
     monkeypatch.setattr(torch, "compile", fake_compile)
     _episode(mode="P2", t_final=0.3)
     assert dirs == [str(tmp_path / "swarm_env" / "torchinductor")]
+
+
+def test_compiled_decision_sees_the_same_strides_every_call(monkeypatch):
+    """Dynamo guards on strides (size-1 dimensions too): every call gets the first call's strides, so the
+    compiled function is not recompiled at the second decision (at B = 1 the reset's evaluation and the
+    decision's own outputs are views with other strides)."""
+    seen: list = []
+
+    def wider(t):  # the same values as a view of a wider buffer (as inductor's outputs can be)
+        if t.dim() == 0 or t.shape[-1] == 0:
+            return t
+        return torch.cat([t, t.narrow(-1, 0, 1)], -1).narrow(-1, 0, t.shape[-1])
+
+    def fake_compile(fn, **kwargs):
+        def run(*a):
+            seen.append(tuple(t.stride() for t in a))
+            return tuple(wider(t) for t in fn(*a))
+        return run
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    _episode(mode="P2", t_final=0.9)
+    assert len(seen) == 6 and len(set(seen)) == 1, set(seen)  # 18 physics steps, 6 decisions
