@@ -72,7 +72,7 @@ def main() -> int:
     xs = np.repeat(x[None], chunk, 0)
     flat = xs.reshape(chunk, -1)
     flat[np.arange(chunk), np.arange(chunk)] += eps
-    grids = torch.stack([obj._grid(torch.as_tensor(xi, dtype=obj.dtype)) for xi in xs], 1)  # (T+1, B, M, 3)
+    grids = torch.stack([obj.grid(torch.as_tensor(xi, dtype=obj.dtype)) for xi in xs], 1)  # (T+1, B, M, 3)
 
     def fd_chunk() -> None:
         with torch.no_grad():
