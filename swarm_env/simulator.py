@@ -35,6 +35,7 @@ Readings of MODEL.md taken here (also in the README):
 from __future__ import annotations
 
 import functools
+import inspect
 import math
 import os
 import time
@@ -514,6 +515,15 @@ class Simulator:
         function of the two states returning a tuple of tensors, and hashable by value (a frozen
         dataclass): it is part of the compilation key. Eager, it is called after the steps.
 
+        Compiled on CPU without a gradient, the decision runs from an ahead-of-time package
+        (``torch.export`` and AOTInductor, :func:`swarm_env.compiled.build_aot_package`): built once
+        per configuration (about as long as a cold ``torch.compile``) into the compile cache
+        (:func:`swarm_env.compiled.compile_cache_dir`, folder ``aot``), loaded in milliseconds by every
+        later process (no re-tracing); its key is the value of everything above, the ``repr`` of the
+        readout and the source of its module and of this package (see
+        :func:`swarm_env.compiled.aot_package_path`). Elsewhere, and where a package cannot be built,
+        ``torch.compile`` as in :meth:`step_many`.
+
         Returns:
             (the new state, the tuple ``readout(before, after)``).
         """
@@ -747,7 +757,8 @@ def _scatter(old, ids: torch.Tensor, new):
 _STATE_FIELDS = tuple(f.name for f in fields(SimState))
 _EVAL_FIELDS = ("force", "log_att", "log_def", "log_hvu")
 # one compiled function per key (see _decision_key); "failed" disables compilation for the process
-_decisions: dict = {"fns": {}, "seconds": 0.0, "failed": None}
+# "loaded" / "built": first calls served by an ahead-of-time package loaded from the cache / built now
+_decisions: dict = {"fns": {}, "seconds": 0.0, "failed": None, "loaded": 0, "built": 0, "aot_notice": False}
 
 
 def decision_compile_seconds() -> float:
@@ -757,7 +768,7 @@ def decision_compile_seconds() -> float:
 
 def reset_compiled_decisions() -> None:
     """Forget the compiled decision functions and any failure (the next compiled call compiles again)."""
-    _decisions.update(fns={}, seconds=0.0, failed=None)
+    _decisions.update(fns={}, seconds=0.0, failed=None, loaded=0, built=0, aot_notice=False)
 
 
 class _PureStepper:
@@ -860,30 +871,100 @@ def _compiled_decision(sim: Simulator, st: SimState, ev: Evaluation, u: torch.Te
             _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
             return None
     else:
-        missing = compiled_mod.missing_compiler(sim.device)
-        if missing is not None:  # fall back at once, not after tracing the decision twice
-            _decision_fallback(missing)
-            return None
-        # inductor's C++ wrapper (no Python per kernel launch: the point at small batches) for
-        # inference; its default Python wrapper where gradients are needed or the C++ one fails
         t0 = time.perf_counter()
-        tries = ([{"cpp_wrapper": True}] if not grad and sim.device.type == "cpu" else []) + [None]
-        what = f"the decision step ({n} physics steps, batch {sim.batch_size}, {sim.mode})"
-        with compiled_mod.cache_scope(), compiled_mod.slow_compile_notice(what):
-            for i, options in enumerate(tries):
-                fn = _CanonicalStrides(torch.compile(_decision_function(sim.params, sim.mode, sim.dtype,
-                                                                        sim.n_attackers, sim.n_defenders, n, readout),
-                                                     fullgraph=True, dynamic=False, options=options))
-                try:
-                    out = fn(*args)
-                    break
-                except Exception as exc:  # any tracing or backend failure: the next try, at last eager
-                    if i + 1 < len(tries):
-                        continue
-                    msg = str(exc).splitlines()[0] if str(exc) else ""
-                    _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
-                    return None
+        first = _first_decision(sim, n, readout, grad, args)
+        if first is None:
+            return None
+        fn, out = first
         _decisions["fns"][key] = fn
         _decisions["seconds"] += time.perf_counter() - t0
     k, e = len(_STATE_FIELDS), len(_STATE_FIELDS) + len(_EVAL_FIELDS)
     return SimState(*out[:k]), Evaluation(*out[k:e]), tuple(out[e:])
+
+
+def _first_decision(sim: Simulator, n: int, readout, grad: bool, args: tuple):
+    """(function, outputs) of the first call of a key, or None (fallen back to eager, warned once).
+
+    The environments' decision (a readout, no gradient, CPU) runs from an ahead-of-time package,
+    loaded from the cache (milliseconds, and no C++ compiler needed) or built and stored there;
+    everything else, and a package that cannot be built, through ``torch.compile``.
+    """
+    path = _package_path(sim, n, readout) if not grad and sim.device.type == "cpu" else None
+    if path is not None:
+        runner = compiled_mod.load_aot_package(path, args)
+        if runner is not None:
+            try:
+                out = runner(*args)
+                _decisions["loaded"] += 1
+                return runner, out
+            except Exception as exc:  # a package that loads but cannot run: build it again
+                _aot_notice(f"running {path.name} failed", exc)
+    missing = compiled_mod.missing_compiler(sim.device)
+    if missing is not None:  # fall back at once, not after tracing the decision
+        _decision_fallback(missing)
+        return None
+    what = f"the decision step ({n} physics steps, batch {sim.batch_size}, {sim.mode})"
+    fn = _decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers, sim.n_defenders, n, readout)
+    if path is not None:
+        with compiled_mod.cache_scope(), compiled_mod.slow_compile_notice(what):
+            try:
+                compiled_mod.build_aot_package(fn, args, path)
+                runner = compiled_mod.load_aot_package(path, args)
+                if runner is None:
+                    raise RuntimeError(f"the package {path} it wrote could not be loaded")
+                out = runner(*args)
+                _decisions["built"] += 1
+                return runner, out
+            except Exception as exc:  # export or AOT compilation failed: torch.compile below
+                _aot_notice("building the ahead-of-time package failed", exc)
+    # inductor's C++ wrapper (no Python per kernel launch: the point at small batches) for
+    # inference; its default Python wrapper where gradients are needed or the C++ one fails
+    tries = ([{"cpp_wrapper": True}] if not grad and sim.device.type == "cpu" else []) + [None]
+    with compiled_mod.cache_scope(), compiled_mod.slow_compile_notice(what):
+        for i, options in enumerate(tries):
+            compiled = _CanonicalStrides(torch.compile(fn, fullgraph=True, dynamic=False, options=options))
+            try:
+                return compiled, compiled(*args)
+            except Exception as exc:  # any tracing or backend failure: the next try, at last eager
+                if i + 1 < len(tries):
+                    fn = _decision_function(sim.params, sim.mode, sim.dtype, sim.n_attackers, sim.n_defenders, n,
+                                            readout)
+                    continue
+                msg = str(exc).splitlines()[0] if str(exc) else ""
+                _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
+                return None
+    return None
+
+
+def _package_path(sim: Simulator, n: int, readout):
+    """The ahead-of-time package of this decision (see :func:`swarm_env.compiled.aot_package_path`), or
+    None where the decision is not packaged: no readout (``step_many``), or a readout whose value does
+    not identify it (not a frozen dataclass with a plain repr, or its class has no source file)."""
+    if readout is None or not compiled_mod.aot_enabled():
+        return None
+    cls = type(readout)
+    params = getattr(cls, "__dataclass_params__", None)
+    text = repr(readout)
+    if params is None or not params.frozen or " at 0x" in text:
+        return None
+    try:
+        source = inspect.getsourcefile(cls)
+    except TypeError:
+        source = None
+    if source is None:
+        return None
+    desc = repr((repr(sim.params), sim.mode, n, sim.batch_size, sim.n_attackers, sim.n_defenders, str(sim.dtype),
+                 str(sim.device), f"{cls.__module__}.{cls.__qualname__}", text))
+    try:
+        return compiled_mod.aot_package_path(desc, [source])
+    except OSError:
+        return None
+
+
+def _aot_notice(what: str, exc: Exception) -> None:
+    """One logged notice per process that the ahead-of-time package path is not working here."""
+    if _decisions["aot_notice"]:
+        return
+    _decisions["aot_notice"] = True
+    msg = str(exc).splitlines()[0] if str(exc) else ""
+    compiled_mod.log.warning("swarm_env: %s (%s: %s); using torch.compile instead", what, type(exc).__name__, msg[:300])
