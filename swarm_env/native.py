@@ -123,9 +123,6 @@ def build() -> Path:
         key.update(b"\0")
     name = f"pairs-{key.hexdigest()[:20]}{'.dll' if os.name == 'nt' else '.so'}"
     out_dir = cache_dir()
-    for d in (out_dir, Path(tempfile.gettempdir()) / f"swarm_env-native-{_user()}"):
-        if (d / name).exists():
-            return d / name
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         if not os.access(out_dir, os.W_OK):
@@ -135,6 +132,8 @@ def build() -> Path:
         out_dir = Path(tempfile.gettempdir()) / f"swarm_env-native-{_user()}"
         out_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
     lib = out_dir / name
+    if lib.exists():
+        return lib
     with tempfile.TemporaryDirectory(prefix="swarm-native-") as tmp:
         for name, data in src.items():
             Path(tmp, name).write_bytes(data)

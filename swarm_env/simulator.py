@@ -181,7 +181,8 @@ class Simulator:
         self._eval: Evaluation | None = None
         self._layout_cache: dict[str, torch.Tensor] = {}
         # pair path (scenario.interaction; "auto" by N + M): "all_pairs" or "neighbor"
-        self.interaction = resolve_interaction(sc.interaction, sc.n_attackers + sc.n_defenders)
+        self.interaction = resolve_interaction(sc.interaction, sc.n_attackers + sc.n_defenders,
+                                               torch.empty(0, dtype=self.dtype, device=self.device))
         self._neighbors = NeighborLists(sc.neighbor_skin) if self.interaction == "neighbor" else None
         # step_many(compiled=None) default: the compiled decision function (see step_many)
         self.compile_step_many = False

@@ -243,8 +243,16 @@ def test_gradient_flows_through_a_neighbour_rollout():
 def test_auto_selection_and_scenario_fields():
     assert Simulator("small_20v5").interaction == "all_pairs"
     assert Simulator("paper_100v25").interaction == "all_pairs"  # existing scenarios keep the reference
-    big = load_scenario("paper_100v25", n_attackers=NEIGHBOR_MIN_AGENTS, n_defenders=0)
+    from swarm_env.physics import NEIGHBOR_MIN_AGENTS_NATIVE, native_kernel_active
+
+    # the break-even of the kernel that runs (the native one where it builds)
+    n_big = NEIGHBOR_MIN_AGENTS_NATIVE if native_kernel_active() else NEIGHBOR_MIN_AGENTS
+    big = load_scenario("paper_100v25", n_attackers=n_big, n_defenders=0)
     assert Simulator(big).interaction == "neighbor"
+    if native_kernel_active():
+        mid = load_scenario("paper_100v25", n_attackers=NEIGHBOR_MIN_AGENTS, n_defenders=0)
+        assert Simulator(mid).interaction == "all_pairs"
+        assert Simulator(mid, dtype=torch.float64).interaction == "all_pairs"
     assert Simulator(big.replace(interaction="all_pairs")).interaction == "all_pairs"
     assert Simulator(load_scenario("small_20v5", interaction="neighbor")).interaction == "neighbor"
     for bad in (dict(interaction="grid"), dict(kernel_tolerance=0.0), dict(kernel_tolerance=0.5),
@@ -270,8 +278,8 @@ def test_thousands_of_agents_step_in_float32():
     n = 3000
     k = (n / 100) ** (1 / 3)
     sc = load_scenario("paper_100v25", n_attackers=n, n_defenders=n // 4, attacker_spread=10 * k,
-                       attacker_distance=12 * k, defender_radius=8 * k)
-    sim = Simulator(sc, 1, seed=0)
+                       attacker_distance=12 * k, defender_radius=8 * k, interaction="neighbor")
+    sim = Simulator(sc, 1, seed=0)  # (auto would keep all pairs here with the native kernel)
     assert sim.interaction == "neighbor"
     sim.reset()
     with torch.no_grad():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from swarm_env import MODES, Simulator, load_scenario, simulator
+from swarm_env import MODES, Simulator, load_scenario, physics, simulator
 from swarm_env.episode import EngagementCore, make_config
 from swarm_env.hvu_defense_v0 import parallel_env
 
@@ -381,6 +381,9 @@ def test_parallel_env_compile_matches_eager_other_modes(mode):
 
 
 def _check_env_compile_matches_eager(mode: str) -> None:
+    # eagerly the pair terms come from the native kernel (differences formed directly), compiled from
+    # the traced torch kernel (Gram form): over a whole float32 episode they drift apart by 2-3e-5
+    tol = 1e-4 if physics.native_kernel_active() else 1e-5
     (ref, ref_st), (got, got_st) = _run_env(False, mode=mode), _run_env(True, mode=mode)
     assert len(ref) == len(got)
     for r, g in zip(ref[1:], got[1:]):
@@ -388,12 +391,12 @@ def _check_env_compile_matches_eager(mode: str) -> None:
         obs_g, rew_g, term_g, trunc_g, info_g = g
         assert obs_r.keys() == obs_g.keys() and term_r == term_g and trunc_r == trunc_g
         for a in obs_r:
-            np.testing.assert_allclose(obs_g[a], obs_r[a], rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(obs_g[a], obs_r[a], rtol=tol, atol=tol)
             assert rew_g[a] == pytest.approx(rew_r[a], abs=1e-6)
             assert info_g[a].keys() == info_r[a].keys()
             assert info_g[a]["attackers_alive"] == info_r[a]["attackers_alive"]
-            assert info_g[a]["hvu_q"] == pytest.approx(info_r[a]["hvu_q"], abs=1e-5)
-    _assert_close(ref_st, got_st, 1e-5)
+            assert info_g[a]["hvu_q"] == pytest.approx(info_r[a]["hvu_q"], abs=tol)
+    _assert_close(ref_st, got_st, tol)
     if mode in ("P0", "P3"):
         assert not ref_st.attacker_alive.all()
 

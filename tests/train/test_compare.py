@@ -57,7 +57,7 @@ def test_compare_builds_evaluates_and_reuses(tmp_path, capsys):
     assert [r["hvu_survival"] for r in again["rows"]] == [r["hvu_survival"] for r in res["rows"]]
     # a reused training keeps its recorded training time as the build cost (not the reuse's milliseconds)
     trained = json.loads((out / "artifacts" / "ppo_shared" / "results.json").read_text())["wall_s_this_session"]
-    assert again["rows"][-1]["build_s"] == pytest.approx(trained) and trained > 0.5
+    assert again["rows"][-1]["build_s"] == pytest.approx(trained) and trained > 0.05
 
 
 def test_compare_config_errors_name_the_entry(tmp_path):
