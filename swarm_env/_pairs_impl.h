@@ -112,6 +112,16 @@ static inline REAL FN(far_sq)(const FN(Prm) *q) {
 
 static inline REAL FN(log1p_)(REAL t, int series) { return series ? LOG1P_SERIES(t) : LOG1P(t); }
 
+/* the pair weight of one repulsive/cohesive pair: a p(r) with p = v^2 (1 - r0 v), v = 1/r (r clamped
+ * at r_min), 0 at and beyond the cut-off; and (pp) dp/dr^2 = -v^4 (1 - 1.5 r0 v), 0 beyond the
+ * cut-off and where r was clamped */
+static inline REAL FN(pair_p)(REAL r2, REAL rmin2, REAL cut_sq, REAL r0, REAL *pp) {
+    const REAL v = (REAL)1 / SQRT(r2 < rmin2 ? rmin2 : r2), v2 = v * v;
+    const int in = r2 < cut_sq;
+    *pp = (in && r2 > rmin2) ? -v2 * v2 * ((REAL)1 - (REAL)1.5 * r0 * v) : (REAL)0;
+    return in ? v2 * ((REAL)1 - r0 * v) : (REAL)0;
+}
+
 /* ---- forward -------------------------------------------------------------------------------- */
 /* attacker i against the attackers: the cohesion. j = i has x_i - y_j = 0 exactly, so it adds 0. */
 static inline void FN(att_fwd)(int64_t na, REAL xi, REAL yi, REAL zi, const REAL *restrict yx,
@@ -121,8 +131,8 @@ static inline void FN(att_fwd)(int64_t na, REAL xi, REAL yi, REAL zi, const REAL
     for (int64_t j = 0; j < na; j++) {
         const REAL dx = xi - yx[j], dy = yi - yy[j], dz = zi - yz[j];
         const REAL r2 = dx * dx + dy * dy + dz * dz;
-        const REAL v = (REAL)1 / SQRT(r2 < rmin2 ? rmin2 : r2), v2 = v * v;
-        const REAL c = r2 >= d1_sq ? (REAL)0 : aw[j] * v2 * ((REAL)1 - d0 * v);
+        REAL pp;
+        const REAL c = aw[j] * FN(pair_p)(r2, rmin2, d1_sq, d0, &pp);
         fx += c * dx; fy += c * dy; fz += c * dz;
     }
     f[0] += fx; f[1] += fy; f[2] += fz;
@@ -140,8 +150,8 @@ static inline void FN(def_fwd)(int64_t nd, REAL xi, REAL yi, REAL zi, const REAL
     for (int64_t k = 0; k < nd; k++) {
         const REAL dx = xi - sx[k], dy = yi - sy[k], dz = zi - sz[k];
         const REAL r2 = dx * dx + dy * dy + dz * dz;
-        const REAL v = (REAL)1 / SQRT(r2 < rmin2 ? rmin2 : r2), v2 = v * v;
-        const REAL c = r2 >= s0_sq ? (REAL)0 : as[k] * v2 * ((REAL)1 - s0 * v);
+        REAL pp;
+        const REAL c = as[k] * FN(pair_p)(r2, rmin2, s0_sq, s0, &pp);
         fx += c * dx; fy += c * dy; fz += c * dz;
         const REAL zd = r2 * kd < cap ? r2 * kd : cap, za = r2 * ka < cap ? r2 * ka : cap;
         const REAL t_d = wd[k] * ERFC(zd), t_a = wa * ERFC(za);
@@ -242,10 +252,9 @@ static inline void FN(att_bwd)(int64_t i, int64_t na, REAL xi, REAL yi, REAL zi,
     for (int64_t j = (i + 1) / LANES * LANES; j < na; j++) {
         const REAL dx = xi - yx[j], dy = yi - yy[j], dz = zi - yz[j];
         const REAL r2 = dx * dx + dy * dy + dz * dz;
-        const REAL v = (REAL)1 / SQRT(r2 < rmin2 ? rmin2 : r2), v2 = v * v;
-        const int in = r2 < d1_sq && j > i;
-        const REAL p = in ? v2 * ((REAL)1 - d0 * v) : (REAL)0;
-        const REAL pp = (in && r2 > rmin2) ? -v2 * v2 * ((REAL)1 - (REAL)1.5 * d0 * v) : (REAL)0;
+        REAL pp;
+        REAL p = FN(pair_p)(r2, rmin2, d1_sq, d0, &pp);
+        if (j <= i) p = pp = 0; /* the lanes before i + 1 in its vector block */
         const REAL gdi = gfx * dx + gfy * dy + gfz * dz, gdj = fx_[j] * dx + fy_[j] * dy + fz_[j] * dz;
         const REAL aj = aw[j];
         ga[j] += p * gdi;
@@ -271,10 +280,8 @@ static inline void FN(def_bwd)(int64_t nd, REAL xi, REAL yi, REAL zi, REAL gfx, 
     for (int64_t k = 0; k < nd; k++) {
         const REAL dx = xi - sx[k], dy = yi - sy[k], dz = zi - sz[k];
         const REAL r2 = dx * dx + dy * dy + dz * dz;
-        const REAL v = (REAL)1 / SQRT(r2 < rmin2 ? rmin2 : r2), v2 = v * v;
-        const int in = r2 < s0_sq;
-        const REAL p = in ? v2 * ((REAL)1 - s0 * v) : (REAL)0;
-        const REAL pp = (in && r2 > rmin2) ? -v2 * v2 * ((REAL)1 - (REAL)1.5 * s0 * v) : (REAL)0;
+        REAL pp;
+        const REAL p = FN(pair_p)(r2, rmin2, s0_sq, s0, &pp);
         const REAL gd = gfx * dx + gfy * dy + gfz * dz;
         gas[k] += p * gd;
         /* the defenders' fire on i (kernel sigma_d) and i's fire on defender k (sigma_a) */
