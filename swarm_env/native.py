@@ -248,8 +248,13 @@ def forward(p, x, s, h, c_att, c_def, e_att, e_def):
 
     Inputs: CPU tensors of one dtype (float32 or float64); made contiguous here. No autograd.
     """
+    return _forward(p, [t.detach().contiguous() for t in (x, s, h, c_att, c_def, e_att, e_def)])
+
+
+def _forward(p, ins):
+    """:func:`forward` on inputs already detached and contiguous."""
     lib = _load()
-    ins = [t.detach().contiguous() for t in (x, s, h, c_att, c_def, e_att, e_def)]
+    x, s = ins[0], ins[1]
     b, n, m = x.shape[0], x.shape[1], s.shape[1]
     force = x.new_empty((b, n, 3))
     log_att, log_def, log_hvu = x.new_empty((b, n)), x.new_empty((b, m)), x.new_empty((b,))
@@ -286,7 +291,7 @@ class PairKernel(torch.autograd.Function):
         ins = [t.detach().contiguous() for t in (x, s, h, c_att, c_def, e_att, e_def)]
         ctx.p = p
         ctx.save_for_backward(*ins)
-        return forward(p, *ins)
+        return _forward(p, ins)
 
     @staticmethod
     @torch.autograd.function.once_differentiable

@@ -48,16 +48,19 @@ def _torch_kernel(p, *args):
     return physics._pair_forward(p, *args)[0]
 
 
-def _close(got, ref, rtol: float):
-    for f, a, b in zip(OUTPUTS, got, ref):
-        scale = float(b.abs().max()) if b.numel() else 0.0
-        assert torch.allclose(a, b, rtol=rtol, atol=rtol * scale + 1e-300), (f, float((a - b).abs().max()), scale)
+def _worst(got, ref) -> float:
+    """The largest difference of any output, relative to that output's largest magnitude."""
+    worst = 0.0
+    for a, b in zip(got, ref):
+        if b.numel():
+            worst = max(worst, float((a - b).abs().max()) / max(float(b.abs().max()), 1e-300))
+    return worst
 
 
 @pytest.mark.parametrize("n,m", [(30, 8), (1, 1), (7, 0), (9, 17), (100, 25)])
 def test_forward_equals_the_torch_kernel_float64(n, m):
     p, *args = _args(n, m, 3)
-    _close(native.forward(p, *args), _torch_kernel(p, *args), 1e-12)
+    assert _worst(native.forward(p, *args), _torch_kernel(p, *args)) <= 1e-12
 
 
 def test_forward_equals_the_torch_kernel_float32():
@@ -65,16 +68,16 @@ def test_forward_equals_the_torch_kernel_float32():
     _, *a64 = _args(40, 10, 4, D64)
     ref = _torch_kernel(p, *a64)
     # against float64: the native float32 kernel forms x_i - y_j directly (no Gram form)
-    _close([t.double() for t in native.forward(p, *args)], ref, 2e-5)
+    got = [t.double() for t in native.forward(p, *args)]
+    assert _worst(got, ref) <= 2e-5
+    assert all(t.dtype == torch.float32 for t in native.forward(p, *args))
 
 
 def test_far_rows_equal_the_full_computation():
     """Engagement 0 runs every row in the far variant (Phi = erfc(cap) and Phi' = 0 written in, no
     erfc evaluated); it equals the torch kernel, which evaluates every erfc."""
     p, *args = _args(20, 6, 2)
-    got = native.forward(p, *args)
-    ref = _torch_kernel(p, *args)
-    _close(got, ref, 1e-12)
+    assert _worst(native.forward(p, *args), _torch_kernel(p, *args)) <= 1e-12
     x, s = args[0][0], args[1][0]
     r2 = ((x[:, None] - s[None]) ** 2).sum(-1)
     assert float(r2.min()) * min(p.kernel_a, p.kernel_d) > physics._ERFC_CAP[D64]  # really all far
@@ -155,7 +158,7 @@ def test_expanded_and_strided_inputs():
        spread=st.floats(0.5, 60.0))
 def test_agrees_with_the_torch_kernel_everywhere(n, m, b, seed, spread):
     p, *args = _args(n, m, b, seed=seed, spread=spread)
-    _close(native.forward(p, *args), _torch_kernel(p, *args), 1e-11)
+    assert _worst(native.forward(p, *args), _torch_kernel(p, *args)) <= 1e-11
 
 
 def test_simulator_rollouts_equal_with_either_kernel():
