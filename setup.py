@@ -2,7 +2,7 @@
 
 The repository's ``configs/`` (scenarios, training and experiment configs) stays the one source
 of truth; it ships inside the wheel as the data folder ``swarm_env/configs`` (``package_dir``
-maps it there), where :func:`swarm_env.scenario.config_root` finds it through
+maps it there), where :func:`swarm_env.sim.scenario.config_root` finds it through
 ``importlib.resources``. Its subfolders are listed as (namespace) packages of data only.
 """
 
@@ -13,5 +13,5 @@ CONFIGS = ["swarm_env.configs", *(f"swarm_env.configs.{p}" for p in find_namespa
 setup(
     packages=[*find_packages(include=["swarm_env*", "agents*", "train*"]), *CONFIGS],
     package_dir={"swarm_env.configs": "configs"},
-    package_data={"swarm_env": ["py.typed", "_pairs.c", "_pairs_impl.h"], **{p: ["*.yaml"] for p in CONFIGS}},
+    package_data={"swarm_env": ["py.typed"], "swarm_env.sim.kernels": ["_pairs.c", "_pairs_impl.h"], **{p: ["*.yaml"] for p in CONFIGS}},
 )

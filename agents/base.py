@@ -7,7 +7,7 @@ A controller maps the batched simulator state to defender accelerations ``(B, M,
         def __call__(self, state: SimState) -> torch.Tensor: ...
 
 An open-loop controller sets ``open_loop = True`` and returns the defender positions at
-t_{k+1} instead (see :data:`swarm_env.simulator.Controller`). Evaluation code never needs to know
+t_{k+1} instead (see :data:`swarm_env.sim.simulator.Controller`). Evaluation code never needs to know
 which kind it holds: it calls ``sim.rollout(controller)``.
 """
 

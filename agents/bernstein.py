@@ -205,7 +205,7 @@ class BernsteinTrajectory:
         """Write an ``.npz`` with ``control_points``, ``t_final`` and JSON ``meta`` (atomic)."""
         import io
 
-        from train.runs import atomic_write_bytes  # local import: agents does not need train otherwise
+        from swarm_env.files import atomic_write_bytes
 
         path = Path(path)
         buf = io.BytesIO()
@@ -216,7 +216,7 @@ class BernsteinTrajectory:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> BernsteinTrajectory:
-        from swarm_env.validation import read_npz
+        from swarm_env.files import read_npz
 
         z = read_npz(path, ("control_points", "t_final"), "a Bernstein trajectory file (written by `swarm optimize`)")
         try:

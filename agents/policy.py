@@ -25,11 +25,12 @@ from typing import Any
 
 import numpy as np
 import torch
-import yaml
 
 from swarm_env import SimState, Simulator
-from swarm_env.observations import ObservationSpec, defender_observations, global_state
-from swarm_env.validation import read_npz
+from swarm_env.envs.observations import ObservationSpec, defender_observations, global_state
+from swarm_env.files import read_npz
+
+from .spec import algo_class, is_run_folder, read_run_config
 
 __all__ = ["PolicyController", "build_sb3_policy", "is_run_folder", "load_normalization", "load_policy_file",
            "read_run_config", "sb3_policy_kwargs"]
@@ -41,26 +42,6 @@ SB3_ZIP_NOTE = ("a `swarm train` run folder is loaded from its own policy.pt and
 NORM_FORMAT = "swarm-engage vecnormalize v1"
 _NORM_KEYS = ("obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_count", "clip_obs", "clip_reward",
               "gamma", "epsilon", "norm_obs", "norm_reward")
-
-
-def read_run_config(path: str | Path) -> tuple[Path, Path, Any]:
-    """``(path, its run folder, the folder's TrainConfig)`` for a run folder or a file inside one."""
-    from train.config import TrainConfig
-
-    p = Path(path)
-    folder = p.parent if p.is_file() else p
-    if not (folder / "config.yaml").exists():
-        raise FileNotFoundError(f"{folder}: no config.yaml (not a `swarm train` run folder)")
-    raw = yaml.safe_load((folder / "config.yaml").read_text())
-    return p, folder, TrainConfig(**raw.get("train", raw))
-
-
-def is_run_folder(path: str | Path) -> bool:
-    p = Path(path)
-    if p.is_file():
-        p = p.parent
-    return (p / "config.yaml").exists() and any(
-        (p / f).exists() for f in ("policy.pt", "best_policy.pt", "model.zip", "best_model.zip"))
 
 
 # -- the project's own files (no code runs when they are read) -----------------------------------
@@ -75,8 +56,6 @@ def sb3_policy_kwargs(cfg: Any) -> dict[str, Any]:
 
 def build_sb3_policy(cfg: Any, observation_space: Any, action_space: Any) -> Any:
     """The (untrained) SB3 ``MlpPolicy`` a training config builds, without an algorithm or env."""
-    from train.config import algo_class
-
     cls = algo_class(cfg.algo)
     kwargs = sb3_policy_kwargs(cfg)
     if cfg.algo != "td3":  # PPO and SAC pass use_sde to their policy
@@ -193,8 +172,6 @@ class PolicyController:
         ``best_policy.pt``; the zip itself (SB3's format, whose cloudpickle payload runs code when
         loaded) is opened only with ``trust_sb3_zip=True``, for a zip from a source you trust.
         """
-        from train.config import algo_class
-
         p, folder, cfg = read_run_config(path)
         if p.is_file():
             tail = next((t for t in ("model.zip", "policy.pt") if p.name.endswith(t)), None)

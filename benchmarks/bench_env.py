@@ -17,7 +17,7 @@ Measured, all in the same process (so on the same machine load):
 * ``HVUDefenseVecEnv`` (shared-policy layout) at B = 256: agent-steps/s = B x M / step time.
 * The ParallelEnv as users meet it (the default: each decision one ``torch.compile``'d function with
   its readout, :meth:`swarm_env.Simulator.decide`) and eagerly (``compile=False``), with the first
-  decision's wall time (the compilation; torch's on-disk cache, :func:`swarm_env.compiled.compile_cache_dir`,
+  decision's wall time (the compilation; torch's on-disk cache, :func:`swarm_env.sim.compilation.compile_cache_dir`,
   makes a second run of the script compile faster: set ``TORCHINDUCTOR_CACHE_DIR`` to an empty
   folder for a cold compile).
 * With ``--compile``: also the VecEnv with ``compile=True`` beside its eager row (``--vec-envs 0``
@@ -130,7 +130,7 @@ def bench_vec(scenario: str, n_envs: int, min_time: float, compile: bool = False
     """The SB3 VecEnv (``compile=False`` unless asked: its compiled row needs ``--compile``)."""
     import torch
 
-    from swarm_env.vec_env import HVUDefenseVecEnv
+    from swarm_env.envs.vec_env import HVUDefenseVecEnv
 
     before = torch.get_num_threads()
     if threads is not None:

@@ -120,7 +120,7 @@ def run_one(n: int, b: int, path: str, compiled: bool, layout: str, device: str,
     if sim._neighbors is not None:
         out["rebuilds_per_step"] = (sim._neighbors.builds - builds0) / steps
     if compiled:
-        from swarm_env import compiled as comp
+        from swarm_env.sim.kernels import compiled as comp
 
         out["compile_seconds"] = comp.compile_seconds()
         out["compile_failed"] = comp._state["failed"]

@@ -7,9 +7,9 @@ For each mode and batch size B it times a forward rollout under ``torch.no_grad`
 ``--repeats``), and for P2 the forward + backward pass of the gradient of -log Q_0 with respect
 to a prescribed defender trajectory. In the same process it times the vectorised NumPy peer
 (:mod:`benchmarks.numpy_peer`: one engagement, (N, N) and (N, M) arrays, no Python loop over agents,
-the simulator's dtype; checked against :mod:`swarm_env.reference` first) so that speed is also
+the simulator's dtype; checked against :mod:`swarm_env.sim.reference` first) so that speed is also
 reported as a ratio ("x NumPy"), which is robust to the machine's noise; the loop-style oracle
-:mod:`swarm_env.reference` is timed too, for reference.
+:mod:`swarm_env.sim.reference` is timed too, for reference.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from numpy_peer import NumpyPeer, check_against_reference
 
 from swarm_env import MODES, Simulator, load_scenario
-from swarm_env.reference import RefState, reference_step
+from swarm_env.sim.reference import RefState, reference_step
 
 
 def _best(fn, repeats: int) -> float:
@@ -110,7 +110,7 @@ def bench_numpy(sc, repeats: int, dtype=np.float32) -> float:
 
 
 def bench_reference(sc, repeats: int) -> float:
-    """Seconds per step of one engagement in the loop-style oracle :mod:`swarm_env.reference`."""
+    """Seconds per step of one engagement in the loop-style oracle :mod:`swarm_env.sim.reference`."""
     sc2 = sc.replace(mode="P2")
     u = np.zeros((sc.n_defenders, 3))
     st = reference_step(sc2, RefState(*_engagement_state(sc)), u)  # caches F
@@ -176,17 +176,17 @@ def main(argv: list[str] | None = None) -> dict:
     sc = load_scenario(args.scenario)
     dtype = getattr(torch, args.dtype)
     agents = sc.n_attackers + sc.n_defenders
-    from swarm_env import physics
+    from swarm_env.sim import kernels
 
-    kernel = "native (swarm_env.native)" if physics.native_kernel_active(torch.empty(0, dtype=dtype)) else "torch"
+    kernel = "native (swarm_env.sim.kernels.native)" if kernels.native_kernel_active(torch.empty(0, dtype=dtype)) else "torch"
     print(f"{sc.name}: N={sc.n_attackers}, M={sc.n_defenders}, {args.dtype}, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, {platform.processor() or platform.machine()}, pair kernel: {kernel}")
     worst = check_against_reference(sc.replace(mode="P2"), steps=10, into=400)
     if worst > 1e-9:
-        raise SystemExit(f"the NumPy peer disagrees with swarm_env.reference (relative {worst:.1e})")
+        raise SystemExit(f"the NumPy peer disagrees with swarm_env.sim.reference (relative {worst:.1e})")
     np_step = bench_numpy(sc, args.repeats, np.dtype(args.dtype))
     ref_step = bench_reference(sc, args.repeats)
-    print(f"NumPy peer (vectorised, {args.dtype}; agrees with swarm_env.reference to {worst:.0e}): "
+    print(f"NumPy peer (vectorised, {args.dtype}; agrees with swarm_env.sim.reference to {worst:.0e}): "
           f"{1 / np_step:,.0f} engagement-steps/s ({agents / np_step:,.0f} agent-steps/s); "
           f"loop-style reference: {1 / ref_step:,.0f} engagement-steps/s\n")
     rows = []

@@ -3,7 +3,7 @@
 One engagement, no batch dimension and no Python loop over agents: the pair terms are
 (N, N) and (N, M) arrays, the pair sums matrix products. It is what a competent NumPy
 implementation of the model looks like (the slow, obvious one that writes out every difference
-vector is :mod:`swarm_env.reference`, which the tests use as the oracle; this one is checked
+vector is :mod:`swarm_env.sim.reference`, which the tests use as the oracle; this one is checked
 against it by :func:`check_against_reference` and ``tests/test_numpy_peer.py``):
 
 * squared distances in the Gram form ``|x_i|^2 + |y_j|^2 - 2 x_i . y_j`` on coordinates centred on
@@ -25,14 +25,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.special import erfc
 
-from swarm_env.scenario import Scenario
+from swarm_env.sim.scenario import Scenario
 
 __all__ = ["NumpyPeer", "PeerState", "check_against_reference"]
 
 
 @dataclass
 class PeerState:
-    """One engagement; the fields of :class:`swarm_env.reference.RefState` plus the cached evaluation."""
+    """One engagement; the fields of :class:`swarm_env.sim.reference.RefState` plus the cached evaluation."""
 
     x: np.ndarray  # (N, 3)
     v: np.ndarray
@@ -154,7 +154,7 @@ class NumpyPeer:
 
 def check_against_reference(sc: Scenario, steps: int = 40, seed: int = 0, dtype=np.float64,
                             into: int = 0) -> float:
-    """Largest relative difference of positions and Q between the peer and :mod:`swarm_env.reference`.
+    """Largest relative difference of positions and Q between the peer and :mod:`swarm_env.sim.reference`.
 
     Both step the seeded layout of ``sc`` (its mode; P0 with the same draws) for ``steps`` steps
     under a fixed random control, after ``into`` steps of the simulator (float64) into the engagement.
@@ -162,7 +162,7 @@ def check_against_reference(sc: Scenario, steps: int = 40, seed: int = 0, dtype=
     import torch
 
     from swarm_env import Simulator
-    from swarm_env.reference import RefState, reference_step
+    from swarm_env.sim.reference import RefState, reference_step
 
     sim = Simulator(sc, 1, seed=seed, dtype=torch.float64)
     sim.reset()

@@ -1,4 +1,4 @@
-"""One set of input rules for every face of the project (environments, files, command line).
+"""One set of input rules for every face of the project (simulator, environments, command line).
 
 * :func:`check_seed`: a seed is None or an integer >= 0 (Python ``int`` or a numpy integer);
   booleans, floats, strings and negative numbers are rejected. This is Gymnasium's rule
@@ -8,8 +8,6 @@
 * :func:`as_real_array`: actions are real numbers (ints or floats, plain or numpy, any nesting);
   complex, boolean, string and other objects are rejected instead of being cast (numpy would
   drop an imaginary part with a warning, and read ``"1.5"`` and ``True`` as numbers).
-* :func:`read_npz`: an ``.npz`` archive read with ``allow_pickle=False`` whose failures say what
-  the file is (truncated, not an archive, missing arrays) and never suggest enabling pickle.
 
 Each raises ``ValueError`` (``TypeError`` for a seed or options of the wrong type, as Python does)
 with a message that names the argument and what is allowed.
@@ -18,14 +16,11 @@ with a message that names the argument and what is allowed.
 from __future__ import annotations
 
 import numbers
-import os
-import zipfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["as_real_array", "check_options", "check_seed", "is_real_array", "read_npz"]
+__all__ = ["as_real_array", "check_options", "check_seed", "is_real_array"]
 
 _REAL_KINDS = frozenset("iuf")
 
@@ -87,36 +82,3 @@ def _describe(value: Any) -> str:
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 80 else text[:77] + "..."
-
-
-def read_npz(path: str | os.PathLike[str], required: tuple[str, ...] = (), what: str = "an .npz archive") -> dict[str, np.ndarray]:
-    """All arrays of the ``.npz`` file ``path`` (``allow_pickle=False``).
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: a directory, an empty or truncated file, not an ``.npz`` archive, an array
-            stored as pickled objects, or one of ``required`` missing; the message names the
-            file and ``what`` it should be.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such file")
-    if path.is_dir():
-        raise ValueError(f"{path}: a directory, expected {what}")
-    if path.stat().st_size == 0:
-        raise ValueError(f"{path}: an empty file, expected {what}")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"{path}: not {what} (not a zip archive; truncated, or another kind of file)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except ValueError as exc:
-        if "pickle" in str(exc):  # an object array: not written by this project, and not loaded
-            raise ValueError(f"{path}: holds pickled Python objects, which are never loaded; expected {what}") from None
-        raise ValueError(f"{path}: not {what} ({exc})") from None
-    except (OSError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-        raise ValueError(f"{path}: a damaged or truncated archive, expected {what} ({type(exc).__name__}: {exc})") from None
-    missing = [k for k in required if k not in data]
-    if missing:
-        raise ValueError(f"{path}: not {what}: missing the array(s) {missing} (it has {sorted(data)})")
-    return data

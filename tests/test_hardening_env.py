@@ -22,9 +22,10 @@ from hypothesis import strategies as st
 
 import swarm_env  # noqa: F401 (registers the ids)
 from swarm_env import Simulator, load_scenario
-from swarm_env.hvu_defense_v0 import parallel_env
-from swarm_env.validation import as_real_array, check_options, check_seed, read_npz
-from swarm_env.vec_env import make_vec_env
+from swarm_env.envs.hvu_defense_v0 import parallel_env
+from swarm_env.envs.vec_env import make_vec_env
+from swarm_env.files import read_npz
+from swarm_env.validation import as_real_array, check_options, check_seed
 
 KW = {"scenario": "small_20v5", "t_final": 5.0}
 BAD_SEEDS = [True, False, np.bool_(True), 1.5, 3.0, "3", -1, np.int64(-2), [3]]
@@ -173,7 +174,7 @@ def test_read_npz_never_suggests_pickle(tmp_path):
 # -- item 8: the simulator raises instead of carrying NaN forward -------------------------------------
 @pytest.mark.parametrize("path", ["step_many", "rollout", "decide"])
 def test_a_non_finite_state_is_a_clear_error(path):
-    from swarm_env.simulator import NonFiniteStateError
+    from swarm_env.sim.simulator import NonFiniteStateError
 
     sim = Simulator(load_scenario("small_20v5", t_final=5.0), batch_size=3, seed=0)
     st0 = sim.reset()

@@ -18,7 +18,7 @@ Each controller entry is one of
 
 Two settings. The fixed layout (the paper's): ``runs`` P0 realisations of ``layout_seed``.
 Held-out layouts (``heldout_layouts: L``): the attackers of L held-out layout seeds
-(:func:`swarm_env.rng.heldout_layout_seeds`, never used to fit anything) against the defenders
+(:func:`swarm_env.sim.rng.heldout_layout_seeds`, never used to fit anything) against the defenders
 of ``layout_seed``, ``runs`` P0 draws each. Every controller is evaluated by
 :func:`train.evaluation.evaluate_controller` with the same seed and layouts: the comparison is
 paired (the same initial positions and the same random numbers). Each row carries the compute
@@ -99,7 +99,7 @@ class CompareConfig(BaseModel):
 
     @property
     def attacker_layouts(self) -> list[int] | None:
-        from swarm_env.rng import heldout_layout_seeds
+        from swarm_env.sim.rng import heldout_layout_seeds
 
         return heldout_layout_seeds(self.heldout_layouts) if self.heldout_layouts else None
 
@@ -232,7 +232,7 @@ def _recorded_build_s(folder: Path) -> float | None:
 
 def _trained(entry: ControllerEntry, cfg: CompareConfig, folder: Path, log, progress: bool = True) -> str:
     from .config import load_train_config
-    from .training import train
+    from .trainers import train
 
     if (folder / "results.json").exists():
         log(f"  {entry.label}: reusing {folder}")
@@ -249,7 +249,7 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print, progress: boo
     import torch
 
     from agents import resolve_controller
-    from swarm_env.plots import plot_comparison
+    from swarm_env.viz.plots import plot_comparison
 
     from .evaluation import evaluate_controller, summary
 

@@ -25,102 +25,34 @@ from __future__ import annotations
 
 import inspect
 import os
-import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
+from agents.spec import (
+    NonNeg,
+    NonNegInt,
+    PolicySpec,
+    PosInt,
+    Strict,
+    algo_class,
+)
+from agents.spec import to_number as _num
 from swarm_env import ScenarioError, load_scenario
-from swarm_env.scenario import config_root
+from swarm_env.sim.scenario import config_root
 
 __all__ = ["ConfigError", "TrainConfig", "algo_class", "apply_overrides", "format_validation_error", "load_train_config",
            "read_config"]
-
-_NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 
 
 class ConfigError(ValueError):
     """An invalid training config; the message names the field."""
 
 
-def _num(v: Any) -> Any:
-    if isinstance(v, bool):
-        raise ValueError("a boolean is not a number")
-    if isinstance(v, str) and _NUMBER.match(v.strip()):
-        return float(v)
-    return v
 
-
-def _int(v: Any) -> Any:
-    v = _num(v)
-    if isinstance(v, float):
-        if not v.is_integer():
-            raise ValueError(f"{v!r} is not a whole number")
-        return int(v)
-    return v
-
-
-PosInt = Annotated[int, BeforeValidator(_int), Field(ge=1)]
-NonNegInt = Annotated[int, BeforeValidator(_int), Field(ge=0)]
-NonNeg = Annotated[float, BeforeValidator(_num), Field(ge=0, allow_inf_nan=False)]
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class EnvSection(_Strict):
-    """Environment options (see :func:`swarm_env.episode.make_config`)."""
-
-    mode: Literal["P0", "P1", "P2", "P3"] = "P2"
-    action_repeat: PosInt | None = None
-    k_attackers: NonNegInt = 8
-    k_defenders: NonNegInt = 4
-    shaping_attackers: NonNeg = 0.0
-    shaping_defenders: NonNeg = 0.0
-    # the HVU's reward term: "survival" (change of Q_0) or "log_survival" (change of log Q_0, P1-P3)
-    reward: Literal["survival", "log_survival"] = "survival"
-    max_cycles: PosInt | None = None
-    obs_clip: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 10.0
-    # fixed layouts (a policy tied to one deployment, e.g. a residual on a plan): every engagement
-    # starts from layout_seed's defenders, facing its attackers or K sampled training layouts
-    # (swarm_env.rng.training_layout_seeds, never the held-out ones); evaluations use layout_seed too
-    layout_seed: NonNegInt | None = None
-    attacker_layouts: PosInt | None = None
-
-    @model_validator(mode="after")
-    def _check_layouts(self) -> EnvSection:
-        if self.attacker_layouts is not None and self.layout_seed is None:
-            raise ValueError("env.attacker_layouts needs env.layout_seed (whose defenders face the attacker layouts)")
-        return self
-
-
-class PolicySection(_Strict):
-    """Network and action parametrisation.
-
-    ``residual``: the policy's action is added to a heuristic's (``greedy``, ``screen``), both in
-    units of u_max and the sum clipped to the box: residual policy learning. The untrained policy
-    (near-zero output) then already acts like the heuristic, and RL learns the correction.
-    """
-
-    residual: str | None = None
-    net_arch: list[PosInt] = [128, 128]
-    # seconds ahead of the plan features (swarm_env.observations.plan_observations) appended to the
-    # observation of a residual on a plan (residual: plan:PATH); None: no plan features
-    plan_lookahead: NonNeg | None = None
-    activation: Literal["tanh", "relu"] = "tanh"
-    log_std_init: Annotated[float, BeforeValidator(_num)] | None = None
-
-
-class NormalizeSection(_Strict):
-    obs: bool = True
-    reward: bool = False
-    clip_obs: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 10.0
-
-
-class EvalSection(_Strict):
+class EvalSection(Strict):
     """Periodic P0 evaluation during training; the best model is kept."""
 
     freq: NonNegInt = 100_000  # timesteps between evaluations (0: only at the end)
@@ -130,7 +62,7 @@ class EvalSection(_Strict):
     seed: NonNegInt = 12345
 
 
-class PretrainSection(_Strict):
+class PretrainSection(Strict):
     """Behaviour cloning from a heuristic before RL (a warm start).
 
     With the default scenarios a near-stationary initial policy never meets the swarm, so the
@@ -146,8 +78,8 @@ class PretrainSection(_Strict):
     lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
 
 
-class APGSection(_Strict):
-    """Analytic policy gradients through the differentiable simulator (``algo: apg``, :mod:`train.apg`).
+class APGSection(Strict):
+    """Analytic policy gradients through the differentiable simulator (``algo: apg``, :mod:`train.trainers.apg`).
 
     Each iteration rolls the policy out in ``layouts`` engagements (the batch: attacker layouts
     against the defenders of ``env.layout_seed``, default 0) in ``mode`` from t = 0 to t_f, and
@@ -183,9 +115,9 @@ class APGSection(_Strict):
     aggregate: Literal["mean_log", "log_mean"] = "mean_log"
 
 
-class DaggerSection(_Strict):
+class DaggerSection(Strict):
     """Distillation of a model-based teacher into the feedback policy by DAgger (``algo: dagger``,
-    :mod:`train.dagger`; Ross, Gordon & Bagnell, AISTATS 2011).
+    :mod:`train.trainers.dagger`; Ross, Gordon & Bagnell, AISTATS 2011).
 
     Each round rolls ``runs`` engagements out in ``mode`` (P0 by default: the losses feedback must
     answer) on ``layouts`` attacker layouts (the nominal one and the next ones of a pool of
@@ -218,24 +150,20 @@ class DaggerSection(_Strict):
         return self
 
 
-class CheckpointSection(_Strict):
+class CheckpointSection(Strict):
     freq: NonNegInt = 100_000  # timesteps between checkpoints (0: only at the end)
     keep: PosInt = 3
 
 
-class TrainConfig(_Strict):
+class TrainConfig(PolicySpec):
+    """A training config (``configs/train/*.yaml``): the :class:`~agents.spec.PolicySpec` of the policy it
+    trains, and the trainer's own settings. Unknown keys are errors here."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
     name: str = "train"
-    scenario: str = "small_20v5"
-    scenario_overrides: dict[str, Any] = {}
-    layout: Literal["shared", "centralised"] = "shared"
-    algo: Literal["ppo", "sac", "td3", "apg", "dagger"] = "ppo"
-    algo_kwargs: dict[str, Any] = {}
-    policy: PolicySection = PolicySection()
-    env: EnvSection = EnvSection()
     n_envs: PosInt = 16
     total_timesteps: PosInt = 100_000
-    seed: NonNegInt = 0
-    normalize: NormalizeSection = NormalizeSection()
     eval: EvalSection = EvalSection()
     checkpoint: CheckpointSection = CheckpointSection()
     pretrain: PretrainSection | None = None
@@ -243,13 +171,6 @@ class TrainConfig(_Strict):
     dagger: DaggerSection | None = None
     device: str = "cpu"
     torch_threads: PosInt | None = None
-
-    @field_validator("algo_kwargs", mode="before")
-    @classmethod
-    def _coerce_numbers(cls, v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: _num(x) if isinstance(x, str) else x for k, x in v.items()}
-        return v
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
@@ -287,7 +208,7 @@ class TrainConfig(_Strict):
         n_layouts = e.pop("attacker_layouts")
         out.update({k: v for k, v in e.items() if v is not None})
         if n_layouts is not None:
-            from swarm_env.rng import training_layout_seeds
+            from swarm_env.sim.rng import training_layout_seeds
 
             out["attacker_layouts"] = training_layout_seeds(n_layouts, offset=self.seed)
         return out
@@ -299,13 +220,6 @@ class TrainConfig(_Strict):
 # trainer-owned arguments of the SB3 constructors
 _MANAGED = {"policy", "env", "seed", "verbose", "tensorboard_log", "policy_kwargs", "device", "_init_setup_model"}
 
-
-def algo_class(name: str):
-    from stable_baselines3 import PPO, SAC, TD3
-
-    if name in ("apg", "dagger"):
-        raise ValueError(f"algo {name} is the project's own trainer (train.{name}), not an SB3 class")
-    return {"ppo": PPO, "sac": SAC, "td3": TD3}[name]
 
 
 def apply_overrides(data: dict[str, Any], items: list[str] | None) -> dict[str, Any]:
@@ -376,7 +290,7 @@ def format_validation_error(exc: ValidationError, kind: str, source: str, model:
 
 def config_dir() -> Path:
     """Folder of the named configs: ``$SWARM_CONFIG_DIR`` (a user's own, with ``train/`` and
-    ``experiments/`` inside) or the shipped ones (:func:`swarm_env.scenario.config_root`)."""
+    ``experiments/`` inside) or the shipped ones (:func:`swarm_env.sim.scenario.config_root`)."""
     env = os.environ.get("SWARM_CONFIG_DIR")
     return Path(env) if env else config_root()
 
@@ -412,3 +326,4 @@ def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: 
         return TrainConfig(**data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, "training", source, TrainConfig, overrides)) from None
+

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from swarm_env import Rollout, Scenario, Simulator, initial_layout, layout_set, load_scenario
-from swarm_env.stats import SurvivalCurves, mean_interval, survival_curves, wilson_interval
+from swarm_env.sim.stats import SurvivalCurves, mean_interval, survival_curves, wilson_interval
 
 __all__ = ["evaluate_controller", "layout_set", "summary"]  # layout_set: swarm_env.layout_set, re-exported
 
@@ -58,7 +58,7 @@ def evaluate_controller(
         dtype: simulator precision.
         record_positions: also return the positions (kept only for realisation 0, as numpy).
         attacker_layouts: a layout set: L seeds of attacker layouts (e.g. the held-out
-            :func:`swarm_env.rng.heldout_layout_seeds`), each against the defenders of
+            :func:`swarm_env.sim.rng.heldout_layout_seeds`), each against the defenders of
             ``layout_seed`` (our deployment is fixed, the swarm is not), ``runs`` realisations
             each: engagement ``l * runs + r`` is layout l's r-th realisation. The P0 draws depend
             only on ``seed``, so two controllers see the same layouts and draws (paired). The
@@ -165,3 +165,12 @@ def summary(result: dict[str, Any], curves: bool = True) -> dict[str, Any]:
         if isinstance(v, float) and not math.isfinite(v):
             out[k] = None
     return out
+
+
+def evaluate_training(ctrl: Any, cfg: Any, scenario: Any) -> dict[str, Any]:
+    """The periodic evaluation of a training run (``cfg.eval``), as JSON: the one evaluation path,
+    on the layouts the run trains from (``env.layout_seed``, else ``eval.layout_seed``)."""
+    e = cfg.eval
+    layout = cfg.env.layout_seed if cfg.env.layout_seed is not None else e.layout_seed
+    res = evaluate_controller(ctrl, scenario, mode=e.mode, runs=e.episodes, seed=e.seed, layout_seed=layout)
+    return summary(res, curves=False)

@@ -16,31 +16,27 @@ import io
 import json
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "clean_stale_tmp", "command_line", "incomplete", "lock_run_dir",
-           "make_run_dir", "run_name", "versions", "write_curves_csv", "write_json"]
+from swarm_env.files import atomic_write_bytes, atomic_write_text
+
+if TYPE_CHECKING:
+    from .config import TrainConfig
+
+__all__ = ["Checkpoints", "EvalLog", "atomic_write_bytes", "atomic_write_text", "clean_stale_tmp", "command_line",
+           "incomplete", "latest_checkpoint", "lock_run_dir", "make_run_dir", "open_run", "purge_tensorboard",
+           "read_json_dict", "read_state_file", "run_name", "torch_bytes", "versions", "write_curves_csv", "write_json"]
 
 INCOMPLETE = "INCOMPLETE"
 _ARGV: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar("swarm_argv", default=None)
-
-
-def _file_mode() -> int:
-    """0666 less the process umask: the mode ``open()`` gives a new file (0644 with the usual umask)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-_FILE_MODE = _file_mode()
 
 
 @contextlib.contextmanager
@@ -74,23 +70,6 @@ def versions() -> dict[str, Any]:
     except (OSError, subprocess.SubprocessError):
         out["git_commit"] = None
     return out
-
-
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write via a temporary file in the same folder and ``os.replace``: never a half file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, _FILE_MODE)  # mkstemp's 0600 would make results unreadable to others
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def clean_stale_tmp(folder: str | os.PathLike[str]) -> list[Path]:
@@ -127,10 +106,6 @@ def lock_run_dir(out: str | os.PathLike[str], what: str, lock_name: str = ".lock
         fh.close()
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    atomic_write_bytes(path, text.encode())
-
-
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_jsonable) + "\n")
 
@@ -145,7 +120,7 @@ def _jsonable(o: Any) -> Any:
 
 def write_curves_csv(path: str | os.PathLike[str], curves: dict[str, Any]) -> None:
     """Survival curves beside a run's JSON: one row per (label, time), the columns of
-    :class:`swarm_env.stats.SurvivalCurves` (``t``, ``hvu``, ``hvu_lo``, ``hvu_hi``, ...) after ``label``."""
+    :class:`swarm_env.sim.stats.SurvivalCurves` (``t``, ``hvu``, ``hvu_lo``, ``hvu_hi``, ...) after ``label``."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     header = None
@@ -184,3 +159,229 @@ def make_run_dir(out: str | os.PathLike[str], config: dict[str, Any], argv: list
     atomic_write_text(out / "command.txt", shlex.join(["swarm", *argv[1:]] if argv and argv[0].endswith("swarm") else argv) + "\n")
     write_json(out / "versions.json", {**versions(), "seed": seed})
     return out
+
+
+# -- what a trainer keeps in its run folder (every trainer of train.trainers uses these) --------------
+_CKPT = re.compile(r"ckpt_(\d+)_(state\.pt|vecnormalize\.npz)")
+
+
+def torch_bytes(obj: Any) -> bytes:
+    """``torch.save(obj)``'s bytes (write them with :func:`atomic_write_bytes`)."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def read_state_file(path: Path, fmt: str, what: str = "a training state") -> dict[str, Any]:
+    """A checkpoint's state file (``weights_only``: tensors and plain containers, no code runs)."""
+    import torch
+
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, or anything but tensors and plain containers
+        raise ValueError(f"{path}: cannot load the checkpoint ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict) or data.get("format") != fmt:
+        raise ValueError(f"{path}: cannot load the checkpoint (not {what} written by `swarm train`)")
+    return data
+
+
+def _checkpoint_files(folder: Path) -> dict[int, list[Path]]:
+    """The checkpoint files in ``folder`` by timestep (from their names, not their order)."""
+    out: dict[int, list[Path]] = {}
+    for f in folder.glob("ckpt_*"):
+        m = _CKPT.fullmatch(f.name)
+        if m:
+            out.setdefault(int(m.group(1)), []).append(f)
+    return out
+
+
+def latest_checkpoint(run: Path) -> dict[str, Any] | None:
+    """The newest complete checkpoint of a run (from ``checkpoint.json``), or None."""
+    meta = Path(run) / "checkpoints" / "checkpoint.json"
+    if not meta.exists():
+        return None
+    fix = "; delete checkpoints/ to restart the run from scratch"
+    try:
+        info = json.loads(meta.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:  # cannot happen with atomic writes, but say so clearly
+        raise ValueError(f"{meta}: corrupt checkpoint index ({exc}){fix}") from None
+    if isinstance(info, dict) and "model" in info and "state" not in info:
+        raise ValueError(f"{meta}: a checkpoint of an older swarm-engage (SB3 zip and pickled VecNormalize), which is "
+                         "not loaded because those formats run code when read; start a new run")
+    ok = (isinstance(info, dict) and isinstance(info.get("timesteps"), int) and info["timesteps"] >= 0
+          and all(isinstance(info.get(k), str) and Path(info[k]).name == info[k] and _CKPT.fullmatch(info[k])
+                  for k in ("state",) + (("vecnormalize",) if info.get("vecnormalize") is not None else ())))
+    if not ok:
+        raise ValueError(f"{meta}: corrupt checkpoint index (expected timesteps, state and vecnormalize entries "
+                         f"naming files in checkpoints/){fix}")
+    for k in ("state", "vecnormalize"):
+        if info.get(k) and not (meta.parent / info[k]).exists():
+            raise ValueError(f"{meta} names {info[k]}, which is missing{fix}")
+    return info
+
+
+class Checkpoints:
+    """A run folder's checkpoint series (``checkpoints/``): numbered state files, an index, rotation.
+
+    ``write(n, save_state, save_norm)`` writes checkpoint ``n`` (timesteps, iterations or rounds,
+    whatever the trainer counts): ``save_state(path)`` writes the state file and ``save_norm(path)``
+    the normalisation statistics (if any), then ``checkpoint.json`` names them (written last and
+    atomically, so the index always names a complete checkpoint), then all but the newest ``keep``
+    are removed. Every trainer (:mod:`train.trainers`) checkpoints through one of these.
+    """
+
+    def __init__(self, run: Path, keep: int, saved_at: int | None = None) -> None:
+        self.dir = run / "checkpoints"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.keep = keep
+        self.saved_at = saved_at  # the newest complete checkpoint
+
+    def write(self, n: int, save_state: Any, save_norm: Any = None) -> None:
+        """Checkpoint ``n`` (timesteps, or APG iterations): ``save_state(path)`` writes the state file,
+        ``save_norm(path)`` the normalisation statistics (if any); then the index, then pruning."""
+        save_state(self.dir / f"ckpt_{n:012d}_state.pt")
+        if save_norm is not None:
+            save_norm(self.dir / f"ckpt_{n:012d}_vecnormalize.npz")
+        write_json(self.dir / "checkpoint.json", {"timesteps": n, "state": f"ckpt_{n:012d}_state.pt",
+                                                  "vecnormalize": f"ckpt_{n:012d}_vecnormalize.npz" if save_norm else None,
+                                                  "time": time.time()})
+        self.saved_at = n
+        files = _checkpoint_files(self.dir)
+        keep = set(sorted(files)[-self.keep:]) | {n}  # the newest by timestep, and always the one just indexed
+        for step, group in files.items():
+            if step not in keep:
+                for f in group:
+                    f.unlink(missing_ok=True)
+
+    def discard_after(self, n: int) -> None:
+        """Remove checkpoints of a discarded segment (timesteps after ``n``, the one resumed from)."""
+        for step, group in _checkpoint_files(self.dir).items():
+            if step > n:
+                for f in group:
+                    f.unlink(missing_ok=True)
+
+
+class EvalLog:
+    """A run folder's evaluation history (``eval_history.json``) and best model (``best.json``).
+
+    ``resumed_at``: the timestep a resumed run continues from; evaluations after it (and a best
+    model found after it) belong to the discarded segment of the killed session and are dropped.
+    Shared by every trainer (:mod:`train.trainers`).
+    """
+
+    def __init__(self, run: Path, resumed_at: int | None = None) -> None:
+        self.run = run
+        self.history: list[dict[str, Any]] = []
+        self.best = -1.0
+        hist_file, best_file = run / "eval_history.json", run / "best.json"
+        if hist_file.exists():
+            self.history = _read_json_list(hist_file)
+        best = read_json_dict(best_file)
+        if resumed_at is not None:
+            kept = [h for h in self.history if h["timesteps"] <= resumed_at]
+            if len(kept) != len(self.history):
+                self.history = kept
+                write_json(hist_file, self.history)
+            if best is not None and best.get("timesteps", 0) > resumed_at:  # found in the discarded segment
+                for f in ("best_policy.pt", "best_vecnormalize.npz", "best_model.zip", "best.json"):
+                    (run / f).unlink(missing_ok=True)
+                best = None
+                self.best = -1.0
+                return
+        if best is not None:
+            self.best = float(best.get("hvu_survival", -1.0))
+        else:
+            self.best = max((h["hvu_survival"]["mean"] for h in self.history), default=-1.0)
+
+    def record(self, out: dict[str, Any], n: int, final: bool, save_best: Any, log: Any,
+               **extra: Any) -> dict[str, Any]:
+        """Append evaluation ``out`` at ``n``; ``log(tag, value)`` logs its means, ``save_best()``
+        writes the best model's files when it is the best so far. ``extra``: more columns."""
+        out["timesteps"] = n
+        out.update(extra)
+        if final:
+            out["final"] = True
+        self.history.append(out)
+        write_json(self.run / "eval_history.json", self.history)
+        hvu = out["hvu_survival"]["mean"]
+        log("eval/hvu_survival", hvu)
+        log("eval/attackers_destroyed", out["attackers_destroyed"]["mean"])
+        log("eval/defenders_lost", out["defenders_lost"]["mean"])
+        if hvu > self.best:
+            self.best = hvu
+            save_best()
+            write_json(self.run / "best.json", {"timesteps": n, "hvu_survival": hvu})
+        return out
+
+    def final_at(self, n: int) -> dict[str, Any] | None:
+        """The final evaluation already recorded at ``n`` (a kill came after it), or None."""
+        last = self.history[-1] if self.history else None
+        return last if last is not None and last.get("final") and last["timesteps"] == n else None
+
+
+def _read_json_list(path: Path) -> list[dict[str, Any]]:
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: corrupt ({exc}); delete it to start the evaluation history afresh") from None
+    if not isinstance(data, list) or not all(isinstance(h, dict) and isinstance(h.get("timesteps"), int)
+                                             and isinstance(h.get("hvu_survival"), dict) for h in data):
+        raise ValueError(f"{path}: not an evaluation history (a list of evaluations); delete it to start afresh")
+    return data
+
+
+def read_json_dict(path: Path) -> dict[str, Any] | None:
+    """A small JSON record of ours, or None when it is missing or unreadable (then it is rebuilt)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def purge_tensorboard(tb: Path, step: int) -> None:
+    """Mark the TensorBoard run that a resumed session continues as restarting at ``step``:
+    TensorBoard drops the discarded segment's events from that step on (a SessionLog START,
+    ``SummaryWriter(purge_step=...)``)."""
+    from stable_baselines3.common.utils import get_latest_run_id
+    from torch.utils.tensorboard import SummaryWriter
+
+    latest = get_latest_run_id(str(tb), "run")
+    if latest:
+        SummaryWriter(log_dir=str(tb / f"run_{latest}"), purge_step=step).close()
+
+
+def open_run(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, total: int, unit: str = "timesteps",
+             key: str = "total_timesteps") -> tuple[dict[str, Any] | None, int | None, dict[str, Any] | None]:
+    """Start or reopen a run folder: ``(checkpoint, resumed_at, finished results or None)``.
+
+    ``total``: the run's length in checkpoint units (``unit``, set by the config field ``key``).
+    """
+    import torch
+
+    from swarm_env import load_scenario
+
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    ckpt = latest_checkpoint(run) if resume else None
+    if not resume:
+        if (run / "checkpoints").exists():
+            raise FileExistsError(f"{run} already holds a training run; use --resume {run} or a new --out")
+        make_run_dir(run, {"train": cfg.to_dict()}, argv=argv, seed=cfg.seed)
+        # the resolved scenario the run trains on, beside config.yaml (which stays a loadable training config)
+        sc = load_scenario(cfg.scenario, **cfg.scenario_overrides).replace(mode=cfg.env.mode)
+        atomic_write_text(run / "scenario.yaml", yaml.safe_dump(sc.to_dict(), sort_keys=False))
+    else:
+        stale = clean_stale_tmp(run)
+        if stale:
+            print(f"removed {len(stale)} temporary file(s) of a write the last session did not finish")
+    resumed_at = (ckpt["timesteps"] if ckpt else 0) if resume else None
+    if ckpt is not None and ckpt["timesteps"] >= total:
+        done = read_json_dict(run / "results.json")
+        if done is not None and done.get("timesteps") == ckpt["timesteps"]:
+            print(f"{run} is finished ({ckpt['timesteps']} of {total} {unit}): nothing to do "
+                  f"(to train on: --resume {run} --set {key}=N)")
+            return ckpt, resumed_at, done
+    return ckpt, resumed_at, None

@@ -541,7 +541,7 @@ def _run_train(job: dict[str, Any], sc: Scenario) -> tuple[dict[str, Any], dict[
     from agents import resolve_controller
 
     from .config import load_train_config
-    from .training import train
+    from .trainers import train
 
     items = [*job["train"]["set"], f"seed={job['seed']}", f"torch_threads={job.get('threads', 1)}",
              f"scenario={json.dumps(job['scenario'])}", f"scenario_overrides={json.dumps(job['scenario_overrides'])}"]
@@ -979,7 +979,7 @@ def aggregate(cfg: SweepConfig, rows: Iterable[dict[str, Any]]) -> list[dict[str
     P0: the Wilson interval of the pooled runs (sum of survivals / sum of runs); P1 - P3: a normal
     interval over the replicates (a single replicate: no spread, the interval is the value).
     """
-    from swarm_env.stats import mean_interval, wilson_interval
+    from swarm_env.sim.stats import mean_interval, wilson_interval
 
     x, y = _axes(cfg)
     others = [n for n in cfg.parameter_names() if n not in (x, y)]

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 import swarm_env
-from swarm_env.wrappers import KeepDeadDefenders
+from swarm_env.envs.wrappers import KeepDeadDefenders
 
 # small_20v5 in P0 with a close, lethal fight: the attackers kill defenders within a few decisions,
 # so defenders leave `agents` mid-episode (the same settings as tests/integrations' LETHAL)

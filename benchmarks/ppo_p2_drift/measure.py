@@ -17,7 +17,7 @@ import torch
 from agents import resolve_controller
 from agents.policy import PolicyController, load_policy_file, read_run_config
 from train.evaluation import evaluate_controller
-from train.training import read_state_file
+from train.runs import read_state_file
 
 TIMES = (10, 20, 30, 40, 50, 60)
 

@@ -7,8 +7,8 @@ import numpy as np
 import torch
 
 from agents.policy import load_policy_file, read_run_config
-from swarm_env.vec_env import make_vec_env
-from train.training import ResidualVecEnv
+from swarm_env.envs.vec_env import make_vec_env
+from train.trainers.sb3 import ResidualVecEnv
 
 torch.set_num_threads(1)
 for run in sys.argv[1:]:

@@ -8,8 +8,9 @@ import numpy as np
 import torch
 
 from agents.policy import load_policy_file, read_run_config
-from swarm_env.vec_env import make_vec_env
-from train.training import ResidualVecEnv, read_state_file
+from swarm_env.envs.vec_env import make_vec_env
+from train.runs import read_state_file
+from train.trainers.sb3 import ResidualVecEnv
 
 torch.set_num_threads(1)
 for run in sys.argv[1:]:

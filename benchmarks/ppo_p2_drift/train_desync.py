@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import torch
 
-import train.training as tr
+import train.trainers.sb3 as tr
 
 _orig_reset = tr.ResidualVecEnv.reset
 

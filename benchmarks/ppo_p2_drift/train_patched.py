@@ -4,7 +4,7 @@
 import os
 import sys
 
-import swarm_env.vec_env as ve
+import swarm_env.envs.vec_env as ve
 
 patches = set(filter(None, os.environ.get("DRIFT_PATCH", "").split(",")))
 if "terminate_tf" in patches:

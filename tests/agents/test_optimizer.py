@@ -82,7 +82,7 @@ def _far_objective(**kw) -> TrajectoryObjective:
 
 
 def test_log_hazard_gradient_is_exact_where_every_pair_is_beyond_the_old_cap() -> None:
-    from swarm_env.physics import Params
+    from swarm_env.sim.model import Params
 
     obj = _far_objective()
     x = obj.stationary_free() + np.random.default_rng(0).normal(size=obj.free_shape) * 0.5

@@ -8,7 +8,7 @@ import pytest
 
 import swarm_env
 from swarm_env import ScenarioError, load_scenario
-from swarm_env.scenario import config_root, scenario_dir
+from swarm_env.sim.scenario import config_root, scenario_dir
 from train.config import ConfigError, load_train_config
 
 ROOT = Path(__file__).resolve().parents[2]

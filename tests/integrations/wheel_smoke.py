@@ -54,15 +54,16 @@ import shutil  # noqa: E402
 os.environ["SWARM_NATIVE_CACHE"] = tempfile.mkdtemp(prefix="swarm-native-smoke-")
 import torch  # noqa: E402
 
-from swarm_env import native, physics  # noqa: E402
+from swarm_env.sim import kernels  # noqa: E402
+from swarm_env.sim.kernels import native  # noqa: E402
 
 if shutil.which("cc") or shutil.which("gcc"):
     assert native.status() == "in use", native.status()
     sim = swarm_env.Simulator(swarm_env.load_scenario("small_20v5", t_final=2.0), 2, seed=0, dtype=torch.float64)
     fast = sim.rollout(reset=True).hvu_q
-    physics.use_native_kernel(False)
+    kernels.use_native_kernel(False)
     slow = sim.rollout(reset=True).hvu_q
-    physics.use_native_kernel(True)
+    kernels.use_native_kernel(True)
     assert torch.allclose(fast, slow, rtol=1e-12, atol=1e-14)
 shutil.rmtree(os.environ.pop("SWARM_NATIVE_CACHE"), ignore_errors=True)
 

@@ -11,7 +11,7 @@ from train.cli import main
 from train.compare import load_compare_config
 from train.config import ConfigError
 
-from .test_training import TINY
+from .trainers.test_sb3 import TINY
 
 
 def _config(tmp_path):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from swarm_env.rng import HELDOUT_LAYOUT_BASE, training_layout_seeds
+from swarm_env.sim.rng import HELDOUT_LAYOUT_BASE, training_layout_seeds
 from train.compare import CompareConfig, run_comparison
 from train.config import ConfigError
 from train.evaluation import evaluate_controller
@@ -43,7 +43,7 @@ def test_heldout_comparison_is_paired_and_reports_compute(tmp_path) -> None:
 
 
 def test_same_controller_twice_gives_identical_rows_paired_draws() -> None:
-    from swarm_env.rng import heldout_layout_seeds
+    from swarm_env.sim.rng import heldout_layout_seeds
 
     a = evaluate_controller(None, "small_20v5", runs=3, seed=4, layout_seed=0, attacker_layouts=heldout_layout_seeds(2))
     b = evaluate_controller(None, "small_20v5", runs=3, seed=4, layout_seed=0, attacker_layouts=heldout_layout_seeds(2))

@@ -26,9 +26,9 @@ import yaml
 
 from train.cli import main
 from train.config import load_train_config
-from train.training import train
+from train.trainers import train
 
-from .test_training import TINY as TRAIN_TINY
+from .trainers.test_sb3 import TINY as TRAIN_TINY
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = {**TRAIN_TINY, "eval": {"freq": 160, "episodes": 4}}
@@ -103,24 +103,11 @@ def test_a_run_killed_during_its_final_evaluation_runs_only_that(run, capsys):
 
 
 def test_pruning_keeps_checkpoints_by_timestep_and_never_the_indexed_one(tmp_path):
-    from train.training import _Checkpoint
+    from train.runs import Checkpoints
 
-    class Model:
-        num_timesteps = 0
-
-        def get_vec_normalize_env(self):
-            return None
-
-    ck = _Checkpoint(tmp_path, freq=1, keep=2, cfg=None)
-    ck.model = Model()
-    from unittest import mock
-
-    with mock.patch("train.training._save_state", lambda m, p: p.write_bytes(b"x")):
-        for n in (9_000_000_000_000, 5, 7):  # names sort as 5 < 7 < 9e12, timesteps too; then a lower one
-            ck.model.num_timesteps = n
-            ck.save()
-        ck.model.num_timesteps = 3
-        ck.save()
+    ck = Checkpoints(tmp_path, keep=2)
+    for n in (9_000_000_000_000, 5, 7, 3):  # names sort as 5 < 7 < 9e12, timesteps too; then a lower one
+        ck.write(n, lambda p: p.write_bytes(b"x"))
     names = sorted(p.name for p in (tmp_path / "checkpoints").glob("ckpt_*"))
     assert _read(tmp_path / "checkpoints" / "checkpoint.json")["timesteps"] == 3
     assert f"ckpt_{3:012d}_state.pt" in names  # the indexed checkpoint survives its own pruning

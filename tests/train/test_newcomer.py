@@ -100,7 +100,7 @@ def test_simulate_results_follow_evaluate_schema_with_curves_beside(tmp_path):
 
 
 def test_wilson_bounds_at_zero_and_one_are_exact():
-    from swarm_env.stats import wilson_interval
+    from swarm_env.sim.stats import wilson_interval
 
     assert wilson_interval(0, 200)[0] == 0.0 and wilson_interval(200, 200)[1] == 1.0
     assert wilson_interval(1, 200)[0] > 0.0
@@ -191,7 +191,7 @@ def test_render_view_follows_the_fight_and_shows_a_scale():
     import torch
 
     from swarm_env import Simulator, load_scenario
-    from swarm_env.render import Renderer
+    from swarm_env.viz.render import Renderer
     from train.commands.render import _frame_state
 
     sc = load_scenario("small_20v5", t_final=20)
@@ -223,7 +223,7 @@ def test_bench_scale_plots_a_single_n(tmp_path):
 
 
 def test_comparison_colours_follow_the_label_not_the_row():
-    from swarm_env.plots import label_colour
+    from swarm_env.viz.plots import label_colour
 
     assert label_colour("greedy pursuit") == label_colour("greedy")
     assert len({label_colour(x) for x in ("stationary", "greedy pursuit", "screen", "Bernstein (P2)", "PPO shared")}) == 5

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--heldout-layouts must be >= 0, got {args.heldout_layouts}")
     heldout = None
     if args.heldout_layouts:
-        from swarm_env.rng import heldout_layout_seeds
+        from swarm_env.sim.rng import heldout_layout_seeds
 
         heldout = heldout_layout_seeds(args.heldout_layouts)
         layout = 0 if layout is None else layout
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _report(res, sc, args, out) -> None:
     """Print the summary line; with a run folder write evaluation.json, curves.csv and the figures."""
-    from swarm_env.plots import plot_survival, plot_trajectory_panels
+    from swarm_env.viz.plots import plot_survival, plot_trajectory_panels
     from train.evaluation import summary
     from train.runs import write_curves_csv, write_json
 

@@ -62,8 +62,8 @@ def write_figures(res, out: Path, title: str = "") -> dict[str, str]:
     """trajectories.png, survival.png and objective.png of an :class:`OptimizeResult`."""
     import matplotlib.pyplot as plt
 
-    from swarm_env.plots import hvu_loss_text, plot_survival, plot_trajectory_panels
-    from swarm_env.stats import survival_curves
+    from swarm_env.sim.stats import survival_curves
+    from swarm_env.viz.plots import hvu_loss_text, plot_survival, plot_trajectory_panels
 
     obj = res.objective
     h_opt = obj.rollout(res.x)

@@ -7,7 +7,7 @@ Example::
     swarm render --scenario small_20v5 --mode P0 --controller greedy --out replay.html
 
 The format is ``--format`` or, without it, the suffix of ``--out``; it is checked (and the writer
-looked up) before anything is simulated. The HTML replay (:mod:`swarm_env.replay`) is one
+looked up) before anything is simulated. The HTML replay (:mod:`swarm_env.viz.replay`) is one
 self-contained file: the plotly.js bundle is embedded, so it opens without a network.
 """
 
@@ -84,7 +84,7 @@ def output_format(args: argparse.Namespace) -> tuple[str, Path]:
     if out is None:
         out = Path(f"episode.{fmt}")
     if fmt == "mp4":
-        from swarm_env.render import mp4_available
+        from swarm_env.viz.render import mp4_available
 
         if not mp4_available():
             raise ValueError("writing .mp4 needs an mp4 writer: pip install imageio-ffmpeg (or av); or use --format gif or html")
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         controller.reset(sim)
     title = f"{sc.name}  {sc.mode}  {args.controller}"
     if fmt == "html":
-        from swarm_env.replay import write_replay
+        from swarm_env.viz.replay import write_replay
 
         with torch.no_grad():
             hist = sim.rollout(controller, record_positions=True)
@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
 def _write_frames(sim: Any, state: Any, controller: Any, sc: Any, args: argparse.Namespace, out: Path,
                   title: str) -> tuple[Path, int]:
     """Step the engagement, drawing a frame every ``--frame-every`` steps; write the animation."""
-    from swarm_env.render import Renderer, write_animation
+    from swarm_env.viz.render import Renderer, write_animation
 
     renderer = Renderer(sc, size=tuple(args.size))
     states = [_frame_state(state)]

@@ -62,7 +62,7 @@ def _fmt_iv(iv: dict[str, float], digits: int = 3) -> str:
 
 
 def _traj_figure(panels: list[tuple[str, dict[str, np.ndarray]]], path: Path, title: str) -> None:
-    from swarm_env.plots import plot_trajectory_panels
+    from swarm_env.viz.plots import plot_trajectory_panels
 
     plot_trajectory_panels(panels, path, title)
 
@@ -71,7 +71,7 @@ def finding_a(args, out: Path, scenario: str, overrides: list[str]) -> dict[str,
     from agents.base import StationaryController
     from agents.trajectory import TrajectoryController
     from swarm_env import load_scenario
-    from swarm_env.plots import hvu_loss_text, plot_survival
+    from swarm_env.viz.plots import hvu_loss_text, plot_survival
     from train.commands.optimize import parse_overrides, run_optimisation
     from train.evaluation import evaluate_controller, summary
 
@@ -105,7 +105,7 @@ def finding_a(args, out: Path, scenario: str, overrides: list[str]) -> dict[str,
 def finding_b(args, out: Path, scenario: str, overrides: list[str]) -> dict[str, Any]:
     from agents.trajectory import TrajectoryController
     from swarm_env import load_scenario
-    from swarm_env.plots import plot_survival
+    from swarm_env.viz.plots import plot_survival
     from train.commands.optimize import parse_overrides, run_optimisation
     from train.evaluation import evaluate_controller, summary
 

@@ -25,7 +25,7 @@ import torch
 from agents import resolve_controller
 from agents.policy import SB3_ZIP_NOTE
 from swarm_env import MODES
-from swarm_env.plots import plot_survival
+from swarm_env.viz.plots import plot_survival
 
 from ..runs import incomplete, make_run_dir, write_curves_csv, write_json
 from ._args import add_no_progress, add_set, add_threads, load_scenario_set, positive_int

@@ -1,7 +1,7 @@
 """``swarm train --config configs/train/NAME.yaml [--set key=value ...] [--out DIR | --resume DIR]``.
 
 Trains defenders with SB3 (PPO, SAC, TD3) on the batched environments; see
-:mod:`train.training` for the run folder, evaluation and checkpoint behaviour.
+:mod:`train.trainers` for the run folder, evaluation and checkpoint behaviour.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..config import TrainConfig, load_train_config
     from ..runs import run_name
-    from ..training import train
+    from ..trainers import train
 
     if args.resume:
         if args.config:

@@ -1,0 +1,472 @@
+"""Training defenders with Stable-Baselines3 on the batched environments (``algo: ppo | sac | td3``).
+
+:func:`train` builds the environment (shared-policy layout: the batched
+:class:`~swarm_env.envs.vec_env.HVUDefenseVecEnv`, one slot per engagement x defender; centralised:
+one slot per engagement), wraps it in ``VecMonitor`` and ``VecNormalize``, and runs PPO, SAC
+or TD3 with
+
+* a tqdm progress bar,
+* TensorBoard logs in ``RUN/tb``,
+* a periodic evaluation in P0 (by default) through :func:`train.evaluation.evaluate_controller`,
+  the same batched Monte Carlo every other controller is judged by; the best model is kept
+  (``best_policy.pt`` + ``best_vecnormalize.npz``, ``best.json`` says from which timestep),
+* checkpoints every ``checkpoint.freq`` timesteps, written atomically (temporary file +
+  ``os.replace``) together with the VecNormalize statistics and a ``checkpoint.json`` naming the
+  newest complete one, so a run killed at any instant (``kill -9`` included) resumes from its
+  last complete checkpoint with :func:`train` ``(resume=True)``: the timestep count and the
+  TensorBoard run continue.
+
+Files: everything the project reads back is its own format, which cannot run code when read:
+``policy.pt`` (the policy's tensors and spaces) and ``ckpt_*_state.pt`` (weights, optimiser
+state, timestep count), read with ``torch.load(weights_only=True)``; ``vecnormalize.npz`` (the
+statistics as arrays, read with ``allow_pickle=False``); JSON. ``model.zip`` /
+``best_model.zip`` are written for SB3 users (``PPO.load``, rl-zoo3) and never read back: an
+SB3 zip is a third-party format whose cloudpickle payload runs code when loaded.
+
+A run folder is locked while a training writes to it (a second ``train`` on it fails at once).
+Resuming restores the weights, optimiser state, timestep count and normalisation statistics,
+drops what the killed session did after that checkpoint (later evaluations from
+``eval_history.json``, a best model found there, later checkpoints, TensorBoard steps: the
+event log is purged from the checkpoint's step on) and the temporary files of a write the kill
+interrupted. Resuming a finished run does nothing (or only the final evaluation, when the kill
+came during it). The environments restart their episodes, so a resumed run is not bit-identical
+to an uninterrupted one (an uninterrupted run with the same seed is).
+"""
+
+from __future__ import annotations
+
+import io
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
+from tqdm.auto import tqdm
+
+from agents.policy import NORM_FORMAT, POLICY_FORMAT, PolicyController, load_normalization, sb3_policy_kwargs
+from agents.spec import algo_class
+from swarm_env import load_scenario
+from swarm_env.envs.vec_env import make_vec_env
+
+from ..config import TrainConfig
+from ..evaluation import evaluate_training
+from ..runs import (
+    Checkpoints,
+    EvalLog,
+    atomic_write_bytes,
+    open_run,
+    purge_tensorboard,
+    read_state_file,
+    torch_bytes,
+    write_json,
+)
+
+__all__ = ["ResidualVecEnv", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
+
+
+# -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
+STATE_FORMAT = "swarm-engage training state v1"
+
+
+def _algo_name(model) -> str:
+    return type(model).__name__.lower()
+
+
+def _save_policy(model, path: Path) -> None:
+    """The policy's weights and spaces (tensors only: ``agents.policy.load_policy_file`` reads them)."""
+    obs, act = model.observation_space, model.action_space
+    atomic_write_bytes(path, torch_bytes({
+        "format": POLICY_FORMAT, "algo": _algo_name(model), "state_dict": model.policy.state_dict(),
+        "observation_low": torch.as_tensor(obs.low), "observation_high": torch.as_tensor(obs.high),
+        "action_low": torch.as_tensor(act.low), "action_high": torch.as_tensor(act.high),
+    }))
+
+
+def _save_norm(venv: VecNormalize, path: Path) -> None:
+    """VecNormalize's statistics and settings as plain arrays (``agents.policy.load_normalization``)."""
+    empty = np.zeros(0)
+    obs = venv.obs_rms if venv.norm_obs else None
+    buf = io.BytesIO()
+    np.savez(buf, format=np.array(NORM_FORMAT), obs_mean=obs.mean if obs else empty, obs_var=obs.var if obs else empty,
+             obs_count=np.array(obs.count if obs else 0.0), ret_mean=np.asarray(venv.ret_rms.mean),
+             ret_var=np.asarray(venv.ret_rms.var), ret_count=np.array(venv.ret_rms.count),
+             clip_obs=np.array(venv.clip_obs), clip_reward=np.array(venv.clip_reward), gamma=np.array(venv.gamma),
+             epsilon=np.array(venv.epsilon), norm_obs=np.array(venv.norm_obs), norm_reward=np.array(venv.norm_reward))
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _save_pair(model, venv: VecNormalize | None, folder: Path, prefix: str) -> None:
+    """``{prefix}policy.pt`` and ``{prefix}vecnormalize.npz`` (ours), and ``{prefix}model.zip`` for SB3 users."""
+    _save_policy(model, folder / f"{prefix}policy.pt")
+    if venv is not None:
+        _save_norm(venv, folder / f"{prefix}vecnormalize.npz")
+    buf = io.BytesIO()
+    model.save(buf)
+    atomic_write_bytes(folder / f"{prefix}model.zip", buf.getvalue())
+
+
+def _save_state(model, path: Path) -> None:
+    """Everything a resumed run needs of the algorithm: state dicts, torch variables, counters."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    _, variables = model._get_torch_save_params()
+    atomic_write_bytes(path, torch_bytes({
+        "format": STATE_FORMAT, "algo": _algo_name(model), "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(getattr(model, "_n_updates", 0)), "params": model.get_parameters(),
+        "variables": {n: recursive_getattr(model, n).detach().cpu().clone() for n in variables},
+    }))
+
+
+def _load_state(model, path: Path) -> None:
+    """Restore :func:`_save_state`'s file into a freshly built ``model`` (``weights_only``: no code runs)."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    data = read_state_file(path, STATE_FORMAT)
+    if data.get("algo") != _algo_name(model):
+        raise ValueError(f"{path}: cannot load the checkpoint (a {data.get('algo')} state, the config says "
+                         f"{_algo_name(model)})")
+    try:
+        model.set_parameters(data["params"], exact_match=True, device=model.device)
+        with torch.no_grad():
+            for name, value in data["variables"].items():
+                recursive_getattr(model, name).copy_(value)
+        model.num_timesteps = int(data["num_timesteps"])
+        model._n_updates = int(data["n_updates"])
+    except (KeyError, AttributeError, RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: cannot load the checkpoint (it does not match config.yaml: "
+                         f"{str(exc).splitlines()[0]})") from None
+
+
+# -- callbacks --------------------------------------------------------------------------------------
+class _Progress(BaseCallback):
+    def __init__(self, total: int, start: int) -> None:
+        super().__init__()
+        self.bar = tqdm(total=total, initial=start, desc="train", unit="step", mininterval=1.0, dynamic_ncols=True)
+        self._last = start
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.num_timesteps - self._last)
+        self._last = self.num_timesteps
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+class _Checkpoint(BaseCallback):
+    """Checkpoints every ``freq`` timesteps into the run's :class:`~train.runs.Checkpoints` series."""
+
+    def __init__(self, series: Checkpoints, freq: int) -> None:
+        super().__init__()
+        self.series, self.freq = series, freq
+        self._next = None
+
+    @property
+    def saved_at(self) -> int | None:
+        return self.series.saved_at
+
+    def _on_training_start(self) -> None:
+        self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
+
+    def save(self) -> None:
+        n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
+        venv = self.model.get_vec_normalize_env()
+        self.series.write(n, lambda path: _save_state(self.model, path),
+                          None if venv is None else (lambda path: _save_norm(venv, path)))
+
+    def _on_step(self) -> bool:
+        if self._next is not None and self.num_timesteps >= self._next:
+            self.save()
+            self._next += self.freq
+        return True
+
+
+class _Evaluate(BaseCallback):
+    """Evaluates the current policy with the project's batched Monte Carlo; keeps the best (:class:`EvalLog`)."""
+
+    def __init__(self, run: Path, cfg: TrainConfig, resumed_at: int | None = None) -> None:
+        super().__init__()
+        self.run, self.cfg = run, cfg
+        self.scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+        self.freq = cfg.eval.freq
+        self._next = None
+        self.log = EvalLog(run, resumed_at)
+        self._t0 = time.perf_counter()
+
+    @property
+    def best(self) -> float:
+        return self.log.best
+
+    def _on_training_start(self) -> None:
+        self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
+        if self.freq and self.cfg.policy.residual and self.model.num_timesteps == 0 and not self.log.history:
+            # a residual policy starts as its base (near-zero correction): evaluated at timestep 0
+            # the base enters the best-model selection, so the kept best_policy.pt is never worse
+            # than the base on this evaluation (PPO fine-tuning can degrade it: docs/ppo_p2_drift.md)
+            self.evaluate()
+            self.logger.dump(0)
+
+    def evaluate(self, final: bool = False) -> dict[str, Any]:
+        venv = self.model.get_vec_normalize_env()
+        ctrl = PolicyController(self.model, layout=self.cfg.layout, k_attackers=self.cfg.env.k_attackers,
+                                k_defenders=self.cfg.env.k_defenders, obs_clip=self.cfg.env.obs_clip,
+                                action_repeat=self.cfg.env.action_repeat,
+                                obs_rms=venv.obs_rms if venv is not None and venv.norm_obs else None,
+                                clip_obs=self.cfg.normalize.clip_obs, residual=self.cfg.policy.residual)
+        res = evaluate_training(ctrl, self.cfg, self.scenario)
+        n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
+        sc = self.scenario
+        per_step = sc.n_defenders if self.cfg.layout == "shared" else 1  # slots per engagement
+        decision_s = (self.cfg.env.action_repeat or max(1, round(0.5 / sc.dt))) * sc.dt
+        return self.log.record(res, n, final, lambda: _save_pair(self.model, venv, self.run, "best_"),
+                               self.logger.record, train_wall_s=time.perf_counter() - self._t0,
+                               engagement_seconds=n / per_step * decision_s)
+
+    def final(self) -> dict[str, Any]:
+        """The final evaluation; one already recorded at this timestep (a kill came after it) is reused."""
+        return self.log.final_at(int(self.model.num_timesteps)) or self.evaluate(final=True)
+
+    def _on_step(self) -> bool:
+        if self._next is not None and self.num_timesteps >= self._next:
+            self.evaluate()
+            self._next += self.freq
+        return True
+
+
+# -- residual actions -------------------------------------------------------------------------------
+class ResidualVecEnv(VecEnvWrapper):
+    """Adds a heuristic's action to the policy's: ``a_env = clip(a_policy + u_base / u_max, -1, 1)``.
+
+    Wraps the batched :class:`~swarm_env.envs.vec_env.HVUDefenseVecEnv` directly; the base
+    controller sees the simulator's state at the decision (exactly as
+    :class:`agents.policy.PolicyController` does at evaluation).
+    """
+
+    def __init__(self, venv, base: str) -> None:
+        super().__init__(venv)
+        from agents import resolve_controller
+
+        self.raw = venv
+        self.sim = venv.simulator
+        self.base = resolve_controller(base, self.sim.scenario)
+        self._u_max = self.sim.scenario.defender_max_accel
+
+    def base_actions(self):
+        u = self.base(self.sim.state) / self._u_max
+        return u.reshape(self.num_envs, -1).to(torch.float32).numpy()
+
+    def reset(self):
+        obs = self.venv.reset()
+        if hasattr(self.base, "reset"):
+            self.base.reset(self.sim)
+        return obs
+
+    def step_async(self, actions):
+        import numpy as np
+
+        a = np.asarray(actions, dtype=np.float32)
+        if not np.isfinite(a).all():  # let the environment name the slot
+            self.venv.step_async(a)
+            return
+        self.venv.step_async(np.clip(a + self.base_actions(), -1.0, 1.0))
+
+    def step_wait(self):
+        return self.venv.step_wait()
+
+
+# -- model ------------------------------------------------------------------------------------------
+def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
+    venv = make_vec_env(n_envs=cfg.n_envs, layout=cfg.layout, seed=cfg.seed, **cfg.env_kwargs())
+    if cfg.policy.residual:
+        venv = ResidualVecEnv(venv, cfg.policy.residual)
+    venv = VecMonitor(venv)
+    gamma = cfg.algo_kwargs.get("gamma", 0.99)
+    if norm_from is not None:
+        st = load_normalization(norm_from)
+        norm = VecNormalize(venv, norm_obs=st["norm_obs"], norm_reward=st["norm_reward"], clip_obs=st["clip_obs"],
+                            clip_reward=st["clip_reward"], gamma=st["gamma"], epsilon=st["epsilon"])
+        if st["norm_obs"]:
+            if st["obs_mean"].shape != norm.obs_rms.mean.shape:
+                raise ValueError(f"{norm_from}: statistics of observations of shape {st['obs_mean'].shape}, the "
+                                 f"environment gives {norm.obs_rms.mean.shape}")
+            norm.obs_rms.mean, norm.obs_rms.var, norm.obs_rms.count = st["obs_mean"], st["obs_var"], st["obs_count"]
+        norm.ret_rms.mean, norm.ret_rms.var, norm.ret_rms.count = st["ret_mean"], st["ret_var"], st["ret_count"]
+        return norm
+    if cfg.normalize.obs or cfg.normalize.reward:
+        return VecNormalize(venv, norm_obs=cfg.normalize.obs, norm_reward=cfg.normalize.reward,
+                            clip_obs=cfg.normalize.clip_obs, gamma=gamma)
+    return venv
+
+
+def build_model(cfg: TrainConfig, venv, tensorboard_log: str | None):
+    cls = algo_class(cfg.algo)
+    model = cls("MlpPolicy", venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
+                policy_kwargs=sb3_policy_kwargs(cfg), device=cfg.device, **cfg.algo_kwargs)
+    if cfg.policy.residual:
+        zero_action_layer(model)
+    return model
+
+
+def zero_action_layer(model) -> None:
+    """Start a residual policy at exactly zero correction: the last layer of the action (PPO's
+    Gaussian mean, SAC's and TD3's actor) is zeroed, so the untrained policy's deterministic action
+    is 0 and the residual controller is exactly its base (SB3 initialises that layer with a small
+    non-zero gain, which made the "untrained" residual differ from its base)."""
+    layers = []
+    if hasattr(model, "actor"):  # SAC: actor.mu is the last Linear; TD3: actor.mu is the whole MLP ending in Tanh
+        mu = model.actor.mu
+        layers.append(mu if isinstance(mu, torch.nn.Linear) else [m for m in mu if isinstance(m, torch.nn.Linear)][-1])
+    else:
+        layers.append(model.policy.action_net)
+    with torch.no_grad():
+        for lin in layers:
+            lin.weight.zero_()
+            lin.bias.zero_()
+    if getattr(model, "actor_target", None) is not None:
+        model.actor_target.load_state_dict(model.actor.state_dict())
+
+
+def _actor_actions(model, obs: torch.Tensor) -> torch.Tensor:
+    """The policy's deterministic action for ``obs``, differentiable (PPO: Gaussian mean)."""
+    if hasattr(model, "actor"):  # SAC, TD3: tanh-squashed deterministic actor
+        try:
+            return model.actor(obs, deterministic=True)
+        except TypeError:
+            return model.actor(obs)
+    return model.policy.get_distribution(obs).distribution.mean
+
+
+def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
+    """Behaviour cloning of ``cfg.pretrain.controller`` into the policy (see PretrainSection).
+
+    The heuristic drives the training VecEnv (its own batched simulator, so the demonstrations
+    come from the training distribution of layouts); slots of dead defenders are left out.
+    """
+    from agents import resolve_controller
+
+    p = cfg.pretrain
+    assert p is not None
+    raw = venv
+    residual = None
+    while hasattr(raw, "venv"):
+        if isinstance(raw, ResidualVecEnv):
+            residual = raw
+        raw = raw.venv
+    sim = raw.simulator
+    expert = resolve_controller(p.controller, sim.scenario)
+    u_max = sim.scenario.defender_max_accel
+    obs = venv.reset()
+    if hasattr(expert, "reset"):
+        expert.reset(sim)
+    xs, ys = [], []
+    for _ in range(p.decisions):
+        st = sim.state
+        a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
+        act = a.reshape(venv.num_envs, -1).numpy()
+        if residual is not None:  # the policy's part of the expert's action
+            act = act - residual.base_actions()
+        if raw.layout == "shared":
+            keep = st.defender_alive.reshape(-1).numpy() if sim.mode in ("P0", "P3") else slice(None)
+            xs.append(obs[keep])
+            ys.append(act[keep])
+        else:
+            xs.append(obs)
+            ys.append(act)
+        obs, _, _, _ = venv.step(act)
+    import numpy as np
+
+    x = torch.as_tensor(np.concatenate(xs), dtype=torch.float32)
+    y = torch.as_tensor(np.concatenate(ys), dtype=torch.float32)
+    params = [q for q in model.policy.parameters() if q.requires_grad]
+    opt = torch.optim.Adam(params, lr=p.lr)
+    g = torch.Generator().manual_seed(cfg.seed)
+
+    def mse() -> float:
+        with torch.no_grad():
+            return float(torch.nn.functional.mse_loss(_actor_actions(model, x), y))
+
+    initial = mse()
+    for _ in range(p.epochs):
+        perm = torch.randperm(len(x), generator=g)
+        for i in range(0, len(x), p.batch_size):
+            idx = perm[i : i + p.batch_size]
+            loss = torch.nn.functional.mse_loss(_actor_actions(model, x[idx]), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    if hasattr(model, "actor_target"):  # keep the off-policy targets consistent with the clone
+        model.actor_target.load_state_dict(model.actor.state_dict())
+    venv.reset()
+    return {"samples": len(x), "initial_mse": initial, "final_mse": mse()}
+
+
+def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
+    """Train per ``cfg`` (an SB3 algorithm) into the (locked) run folder ``run``; see the module docstring."""
+    ckpt, resumed_at, done = open_run(cfg, run, resume, argv, cfg.total_timesteps)
+    if done is not None:
+        return done
+    tb = str(run / "tb")
+    venv = None
+    try:
+        if ckpt is not None:
+            cdir = run / "checkpoints"
+            venv = _make_env(cfg, cdir / ckpt["vecnormalize"] if ckpt.get("vecnormalize") else None)
+            model = build_model(cfg, venv, tb)
+            _load_state(model, cdir / ckpt["state"])
+            start = int(model.num_timesteps)
+            print(f"resuming {run} from {ckpt['state']} at {start} timesteps")
+        else:
+            venv = _make_env(cfg)
+            model = build_model(cfg, venv, tb)
+            start = 0
+            if cfg.pretrain is not None:
+                info = pretrain(model, venv, cfg)
+                write_json(run / "pretrain.json", info)
+                print(f"behaviour cloning from {cfg.pretrain.controller!r}: {info['samples']} samples, "
+                      f"action MSE {info['initial_mse']:.4f} -> {info['final_mse']:.4f}")
+        remaining = cfg.total_timesteps - start
+        evaluator = _Evaluate(run, cfg, resumed_at)
+        series = Checkpoints(run, cfg.checkpoint.keep, saved_at=ckpt["timesteps"] if ckpt else None)
+        checkpointer = _Checkpoint(series, cfg.checkpoint.freq)
+        if resume:
+            series.discard_after(start)
+            purge_tensorboard(run / "tb", start + 1)  # what was logged at the checkpoint's step stays
+        callbacks = [evaluator, checkpointer]
+        if progress:
+            callbacks.insert(0, _Progress(cfg.total_timesteps, start))
+        t0 = time.perf_counter()
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=CallbackList(callbacks), reset_num_timesteps=ckpt is None,
+                        tb_log_name="run")
+        else:  # only the final evaluation is missing (the last session was killed during it)
+            from stable_baselines3.common.utils import configure_logger
+
+            model.set_logger(configure_logger(0, tb, "run", reset_num_timesteps=False))
+        wall = time.perf_counter() - t0
+        checkpointer.init_callback(model)
+        if checkpointer.saved_at != model.num_timesteps:
+            checkpointer.save()
+        norm = model.get_vec_normalize_env()
+        _save_pair(model, norm, run, "")
+        evaluator.init_callback(model)
+        final = evaluator.final()
+        model.logger.dump(model.num_timesteps)
+        if not (run / "best_policy.pt").exists():
+            for name in ("policy.pt", "vecnormalize.npz", "model.zip"):
+                if (run / name).exists():
+                    shutil.copy(run / name, run / f"best_{name}")
+        result = {
+            "name": cfg.name, "algo": cfg.algo, "layout": cfg.layout, "scenario": cfg.scenario,
+            "timesteps": int(model.num_timesteps), "wall_s_this_session": wall,
+            "final_eval": final, "best_eval_hvu_survival": evaluator.best,
+            "resumed_from": ckpt["timesteps"] if ckpt else None,
+        }
+        write_json(run / "results.json", result)
+    finally:
+        if venv is not None:
+            venv.close()
+    return result
