@@ -5,9 +5,12 @@
   gets the mode ``open()`` would give it (0666 less the umask).
 * :func:`read_npz`: an ``.npz`` archive read with ``allow_pickle=False`` whose failures say what
   the file is (truncated, not an archive, missing arrays) and never suggest enabling pickle.
-* :func:`trusted_file` / :func:`private_dir`: a file the package executes or maps (the native
-  kernel's shared library, an ahead-of-time package) is used only if it is a regular file owned by
-  the user, writable by nobody else, in a folder with the same properties.
+* :func:`trusted_file` / :func:`private_dir` / :func:`open_trusted`: a file the package executes or
+  maps (the native kernel's shared library, an ahead-of-time package) is used only if it is a
+  regular file (not a link) owned by the user, writable by nobody else, in a folder with the same
+  properties; :func:`open_trusted` checks the file it opened (no race between check and use) and
+  :class:`TrustedFile` gives a path to exactly that open file for ``dlopen``.
+  :func:`make_private_dir` creates such a folder (mode 0700) or refuses one that is not.
 
 The lowest floor of the project: the simulator, the agents and the command line all use these.
 """
@@ -22,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "private_dir", "read_npz", "trusted_file"]
+__all__ = ["TrustedFile", "atomic_write_bytes", "atomic_write_text", "make_private_dir", "open_trusted", "private_dir",
+           "read_npz", "sha256_file", "trusted_file"]
 
 
 def _file_mode() -> int:
@@ -114,3 +118,85 @@ def trusted_file(path: Path) -> bool:
     if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
         return False
     return private_dir(path.parent)
+
+
+def make_private_dir(path: str | os.PathLike[str]) -> Path:
+    """``path`` as a private directory of this user: created with mode 0700 (parents as needed) when
+    missing, else checked (:func:`private_dir`).
+
+    Raises:
+        PermissionError: it exists but is not a directory of this user that only it can write (a
+            link, another user's, or writable by group or others), or it cannot be created.
+    """
+    path = Path(path)
+    try:
+        path.mkdir(mode=0o700, parents=True)
+    except FileExistsError:
+        pass
+    except OSError as exc:
+        raise PermissionError(f"{path}: cannot create the folder ({exc.strerror or exc})") from None
+    if not private_dir(path):
+        raise PermissionError(f"{path} is not a folder of this user's that only it can write (a link, another "
+                              "user's, or writable by group or others): it is not used")
+    return path
+
+
+class TrustedFile:
+    """An open, checked file (:func:`open_trusted`); ``path`` names exactly that open file (on Linux
+    ``/proc/self/fd/N``: what is loaded is what was checked, whatever happens to the name). Close it
+    (or use it as a context manager) once loaded."""
+
+    def __init__(self, fd: int, name: Path) -> None:
+        self.fd, self.name = fd, name
+        proc = f"/proc/self/fd/{fd}"
+        self.path = proc if os.path.exists(proc) else str(name)
+
+    def sha256(self) -> str:
+        import hashlib
+
+        h = hashlib.sha256()
+        os.lseek(self.fd, 0, os.SEEK_SET)
+        while chunk := os.read(self.fd, 1 << 20):
+            h.update(chunk)
+        return h.hexdigest()
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+    def __enter__(self) -> TrustedFile:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_trusted(path: str | os.PathLike[str]) -> TrustedFile | None:
+    """``path`` opened for reading if it passes the trust rule (:func:`trusted_file`), checked on the
+    open file itself; None when it is missing or not trusted."""
+    path = Path(path)
+    if not hasattr(os, "getuid"):
+        return TrustedFile(os.open(path, os.O_RDONLY), path) if path.is_file() else None
+    if not private_dir(path.parent):
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | getattr(os, "O_NONBLOCK", 0))
+    except OSError:  # missing, or a link (O_NOFOLLOW)
+        return None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o022:
+        os.close(fd)
+        return None
+    return TrustedFile(fd, path)
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of a file's content (hex)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()

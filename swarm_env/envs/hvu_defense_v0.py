@@ -140,7 +140,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import BaseWrapper, parallel_to_aec, wrappers
 
-from ..validation import as_real_array, check_options, check_seed, is_real_array
+from ..validation import as_real_array, check_options, check_seed, is_real_array, plain
 from ..viz.render import EnvRendering
 from .episode import DECISION_SECONDS, summary, summary_dict
 from .observations import defender_observations, global_state
@@ -209,9 +209,10 @@ class raw_env(EnvRendering, ParallelEnv):
         index = self._index
         try:  # fast path: every action a real numeric length-3 sequence (no cast from complex, str, bool)
             for a in self.agents:
-                if not is_real_array(actions[a]):
+                act = plain(actions[a])  # a torch tensor (one that requires grad too) as its values
+                if not is_real_array(act):
                     raise TypeError
-                u[0, index[a]] = actions[a]
+                u[0, index[a]] = act
             ok = bool(np.isfinite(u).all())
         except (TypeError, ValueError):
             ok = False

@@ -33,6 +33,7 @@ from dataclasses import fields
 
 import torch
 
+from ..validation import check_ids, check_seeds
 from . import compilation, kernels, physics, rng
 from .compilation import decision_compile_seconds, reset_compiled_decisions
 from .kernels import Evaluation, NeighborLists, resolve_interaction
@@ -105,23 +106,22 @@ class Simulator:
         self._state: SimState | None = None
         self._eval: Evaluation | None = None
         self._layout_cache: dict[str, torch.Tensor] = {}
-        # pair path (scenario.interaction; "auto" by N + M): "all_pairs" or "neighbor"
+        # pair path (scenario.interaction): "all_pairs", "neighbor", or for a large swarm under "auto"
+        # "auto" (the path of less estimated work, chosen per configuration: interaction_path())
         self.interaction = resolve_interaction(sc.interaction, sc.n_attackers + sc.n_defenders,
                                                torch.empty(0, dtype=self.dtype, device=self.device))
-        self._neighbors = NeighborLists(sc.neighbor_skin) if self.interaction == "neighbor" else None
+        self._neighbors = NeighborLists(sc.neighbor_skin) if self.interaction in ("neighbor", "auto") else None
         # step_many(compiled=None) default: the compiled decision function (see step_many)
         self.compile_step_many = False
 
     # -- seeding ------------------------------------------------------------------------------
     def _set_keys(self, seed: int | Sequence[int], ids: torch.Tensor) -> None:
         ids_list = ids.tolist()
-        if isinstance(seed, int) and not isinstance(seed, bool):
+        seed = check_seeds(seed, len(ids_list))
+        if isinstance(seed, int):
             keys = [rng.engagement_key(seed, i) for i in ids_list]
         else:
-            seeds = list(seed)
-            if len(seeds) != len(ids_list):
-                raise ValueError(f"seed: expected {len(ids_list)} seeds (one per engagement), got {len(seeds)}")
-            keys = [rng.engagement_key(int(s), 0) for s in seeds]
+            keys = [rng.engagement_key(s, 0) for s in seed]
         self._keys[ids.to(self.device)] = torch.tensor(keys, dtype=torch.int64, device=self.device)
         self._episode[ids.to(self.device)] = -1
 
@@ -135,13 +135,28 @@ class Simulator:
     def set_state(self, state: SimState) -> None:
         """Continue from ``state`` (e.g. one saved earlier): branch Monte Carlo runs, re-run a window.
 
-        The cached pairwise evaluation is recomputed from it; the batch size must match.
+        The cached pairwise evaluation is recomputed from it. Every field must have this simulator's
+        shape, dtype and device (a ValueError names the first that does not; nothing is broadcast)
+        and the positions and velocities must be finite and within range.
         """
-        if state.attacker_pos.shape != (self.batch_size, self.n_attackers, 3):
-            raise ValueError(
-                f"state: attacker_pos has shape {tuple(state.attacker_pos.shape)}, expected "
-                f"({self.batch_size}, {self.n_attackers}, 3)"
-            )
+        if not isinstance(state, SimState):
+            raise TypeError(f"state must be a SimState, got {type(state).__name__}")
+        b, n, m = self.batch_size, self.n_attackers, self.n_defenders
+        want = {"t": ((b,), self.dtype), "step": ((b,), torch.int64), "attacker_pos": ((b, n, 3), self.dtype),
+                "attacker_vel": ((b, n, 3), self.dtype), "attacker_q": ((b, n), self.dtype),
+                "attacker_alive": ((b, n), torch.bool), "defender_pos": ((b, m, 3), self.dtype),
+                "defender_vel": ((b, m, 3), self.dtype), "defender_q": ((b, m), self.dtype),
+                "defender_alive": ((b, m), torch.bool), "hvu_pos": ((b, 3), self.dtype), "hvu_q": ((b,), self.dtype),
+                "hvu_alive": ((b,), torch.bool), "hvu_log_q": ((b,), self.dtype)}
+        for name, (shape, dtype) in want.items():
+            v = getattr(state, name)
+            if not isinstance(v, torch.Tensor):
+                raise TypeError(f"state.{name} must be a tensor, got {type(v).__name__}")
+            if tuple(v.shape) != shape or v.dtype != dtype or v.device != self.device:
+                raise ValueError(f"state.{name}: expected shape {shape}, {dtype} on {self.device} (this simulator's "
+                                 f"batch {b}, {n} attackers, {m} defenders), got {tuple(v.shape)}, {v.dtype} on {v.device}")
+        for name in ("attacker_pos", "attacker_vel", "defender_pos", "defender_vel", "hvu_pos"):
+            _check_values(f"state.{name}", getattr(state, name))
         self._state = state
         self._eval = self._evaluate(state)
 
@@ -159,7 +174,15 @@ class Simulator:
         sc = self.scenario
         return physics.evaluate_state(self.params, self.mode, st, interaction=self.interaction,
                                       kernel_tolerance=sc.kernel_tolerance, compile=sc.compile_kernel,
-                                      neighbor_cache=self._neighbors)
+                                      neighbor_cache=self._neighbors, skin=sc.neighbor_skin)
+
+    def interaction_path(self, state: SimState | None = None) -> str:
+        """The pair path ("all_pairs" or "neighbor") that evaluates ``state`` (default: the current one)."""
+        if self.interaction != "auto":
+            return self.interaction
+        st = self.state if state is None else state
+        return kernels.auto_path(self.params, st.attacker_pos, st.defender_pos, self.scenario.kernel_tolerance,
+                                 self.scenario.neighbor_skin)
 
     # -- reset --------------------------------------------------------------------------------
     def _broadcast(self, name: str, value, shape: tuple[int, ...]) -> torch.Tensor:
@@ -168,8 +191,7 @@ class Simulator:
             v = v.expand(shape)
         if v.shape != shape:
             raise ValueError(f"{name}: expected shape {tuple(shape)} or {tuple(shape[1:])}, got {tuple(v.shape)}")
-        if not torch.isfinite(v).all():
-            raise ValueError(f"{name}: contains NaN or infinite values")
+        _check_values(name, v)
         return v
 
     def _layout(self, ids: torch.Tensor, hvu: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -222,9 +244,7 @@ class Simulator:
             Explicit values override the seeded layout (the default HVU is ``scenario.hvu_pos``).
         """
         b = self.batch_size
-        ids = torch.arange(b) if env_ids is None else torch.as_tensor(env_ids, dtype=torch.int64).flatten().cpu()
-        if ids.numel() and (ids.min() < 0 or ids.max() >= b):
-            raise ValueError(f"env_ids must lie in [0, {b}), got {ids.tolist()}")
+        ids = torch.arange(b) if env_ids is None else torch.tensor(check_ids(env_ids, b), dtype=torch.int64)
         if seed is not None:
             self._set_keys(seed, ids)
         dev_ids = ids.to(self.device)
@@ -311,7 +331,9 @@ class Simulator:
                 defender_vel = self._check_input("defender_vel", defender_vel, shape)
         elif u is not None:
             u = self._check_input("u", u, shape)
-        self._state, self._eval = self._advance(st, self._eval, u, defender_pos, defender_vel)
+        nxt, ev = self._advance(st, self._eval, u, defender_pos, defender_vel)
+        _check_finite(self, nxt)  # before it is kept: a state that overflowed is never the current one
+        self._state, self._eval = nxt, ev
         return self._state
 
     def _advance(self, st: SimState, ev: Evaluation, u, s_next, w_next) -> tuple[SimState, Evaluation]:
@@ -543,11 +565,29 @@ class NonFiniteStateError(ValueError):
 _NOT_FINITE = 2**62  # stands in for the step count of a non-finite state in the fused check
 
 
+def max_coordinate(dtype: torch.dtype) -> float:
+    """The largest |coordinate| a simulation in ``dtype`` takes: squared distances of points this far
+    apart (|x - y|^2 <= 12 max^2) stay finite in ``dtype`` (5.3e18 in float32, 3.8e153 in float64)."""
+    return math.sqrt(torch.finfo(dtype).max / 12.0) * 0.99
+
+
+def _check_values(name: str, v: torch.Tensor) -> None:
+    """Positions or velocities given by a user: finite, and within :func:`max_coordinate`."""
+    if not torch.isfinite(v).all():
+        raise ValueError(f"{name}: contains NaN or infinite values")
+    if v.numel() and float(v.abs().max()) > max_coordinate(v.dtype):
+        raise ValueError(f"{name}: |value| up to {float(v.abs().max()):.3g} is beyond what {str(v.dtype).removeprefix('torch.')} "
+                         f"resolves here (squared distances would overflow past {max_coordinate(v.dtype):.3g}); use "
+                         "float64 or coordinates closer to the HVU")
+
+
 def _finite(st: SimState) -> torch.Tensor:
-    """A 0-d bool tensor: are the positions, velocities and attacker Q of ``st`` all finite?
-    (A sum is NaN or infinite when any term is; no host sync.)"""
+    """A 0-d bool tensor: are the positions, velocities and attacker Q of ``st`` all finite, and the
+    positions within :func:`max_coordinate`? (A sum is NaN or infinite when any term is; no host sync.)"""
     total = st.attacker_pos.sum() + st.attacker_vel.sum() + st.defender_pos.sum() + st.defender_vel.sum()
-    return torch.isfinite(total + st.attacker_q.sum())
+    big = torch.maximum(st.attacker_pos.abs().amax(), st.defender_pos.abs().amax()) if st.defender_pos.numel() \
+        else st.attacker_pos.abs().amax()
+    return torch.isfinite(total + st.attacker_q.sum()) & (big <= max_coordinate(st.attacker_pos.dtype))
 
 
 def _check_finite(sim: Simulator, st: SimState) -> None:
@@ -556,15 +596,19 @@ def _check_finite(sim: Simulator, st: SimState) -> None:
         return
     parts = (st.attacker_pos, st.attacker_vel, st.defender_pos, st.defender_vel)
     bad = torch.zeros(st.t.shape, dtype=torch.bool, device=st.t.device)
+    limit = max_coordinate(st.attacker_pos.dtype)
     for x in parts:
         bad |= ~torch.isfinite(x).flatten(1).all(1)
+    for x in parts[::2]:
+        bad |= (x.abs() > limit).flatten(1).any(1)
     bad |= ~torch.isfinite(st.attacker_q).all(1)
     ids = bad.nonzero().flatten().tolist()
     t = float(st.t[ids[0]]) if ids else float("nan")
     raise NonFiniteStateError(
-        f"the state of engagement(s) {ids[:10]} became NaN or infinite by t = {t:g} (scenario {sim.scenario.name!r}, "
-        f"dt = {sim.dt:g}, {str(sim.dtype).removeprefix('torch.')}): its values are beyond what the integration "
-        "resolves; lower dt or the gains / accelerations, or use float64. Reset before stepping again"
+        f"the state of engagement(s) {ids[:10]} became NaN or infinite, or its positions passed "
+        f"{limit:.3g}, by t = {t:g} (scenario {sim.scenario.name!r}, dt = {sim.dt:g}, "
+        f"{str(sim.dtype).removeprefix('torch.')}): its values are beyond what the integration resolves; lower dt or "
+        "the gains / accelerations, or use float64. Reset before stepping again"
     )
 
 

@@ -22,6 +22,8 @@ here too. No back-end imports another's private names: what they share is in :mo
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..model import Params
@@ -34,8 +36,10 @@ __all__ = [
     "INTERACTIONS",
     "NEIGHBOR_MIN_AGENTS",
     "NEIGHBOR_MIN_AGENTS_NATIVE",
+    "NEIGHBOR_PAIR_COST",
     "Evaluation",
     "NeighborLists",
+    "auto_path",
     "compiled_all_pairs",
     "evaluate",
     "evaluate_all_pairs",
@@ -44,6 +48,7 @@ __all__ = [
     "log_hazards",
     "log_pair_hazard",
     "native_kernel_active",
+    "neighbor_fraction",
     "release_scratch",
     "resolve_interaction",
     "use_native_kernel",
@@ -52,24 +57,63 @@ __all__ = [
 release_scratch = torch_pairs.release_scratch
 
 INTERACTIONS = ("auto", "all_pairs", "neighbor")
-# "auto" uses the neighbour path from this many agents (N + M) on; measured with
-# benchmarks/bench_scale.py on CPU, float32, B = 1, constant density: with the torch kernel the two
-# paths break even at a few hundred agents; the native kernel (no pair arrays) is faster than the
-# neighbour path up to N = 3,200 + M = 800 (2x) and even at N = 6,400 + M = 1,600 (1.0x).
+# "auto" never considers the neighbour path below this many agents (N + M): there every pair is
+# cheap, and the lists cost more than they save. Above it, it estimates both paths' work on the
+# configuration at hand (:func:`auto_path`).
 NEIGHBOR_MIN_AGENTS = 600
-NEIGHBOR_MIN_AGENTS_NATIVE = 8000
+NEIGHBOR_MIN_AGENTS_NATIVE = 2000
 NEIGHBOR_CHUNK_AGENTS = 25_000
+# cost of one candidate pair of the neighbour lists relative to one pair of the all-pairs kernel, as
+# measured with benchmarks/bench_scale.py (CPU, float32, B = 1, constant density): the native kernel
+# breaks even with the neighbour path at N + M ~ 8,000, where each attacker has ~150 candidates in
+# its lists (about 1/50 of its N + M pairs); the torch kernel at N + M ~ 600 (about 1/12)
+NEIGHBOR_PAIR_COST = {"native": 50.0, "torch": 12.0}
 
 
 def resolve_interaction(interaction: str, n_agents: int, like: torch.Tensor | None = None) -> str:
-    """The path ("all_pairs" or "neighbor") that ``interaction`` selects for N + M agents; ``like``
-    (a tensor of the simulation's dtype and device) lets "auto" take the native kernel's break-even."""
+    """The path ("all_pairs", "neighbor" or, for a large swarm under "auto", "auto": decided per
+    configuration by :func:`auto_path`) that ``interaction`` selects for N + M agents; ``like`` (a
+    tensor of the simulation's dtype and device) says which all-pairs kernel would run."""
     if interaction not in INTERACTIONS:
         raise ValueError(f"interaction must be one of {INTERACTIONS}, got {interaction!r}")
     if interaction == "auto":
         native_ok = like is not None and _native_ok(like)
-        return "neighbor" if n_agents >= (NEIGHBOR_MIN_AGENTS_NATIVE if native_ok else NEIGHBOR_MIN_AGENTS) else "all_pairs"
+        return "auto" if n_agents >= (NEIGHBOR_MIN_AGENTS_NATIVE if native_ok else NEIGHBOR_MIN_AGENTS) else "all_pairs"
     return interaction
+
+
+def neighbor_fraction(p: Params, x: torch.Tensor, s: torch.Tensor, kernel_tolerance: float, skin: float) -> float:
+    """The expected share of the N (N + M) pairs of a configuration that the neighbour lists hold.
+
+    From each engagement's density: its attackers' bounding box (each side at least the cut-off),
+    with the agents taken as spread uniformly inside, holds a share min(1, v / V) of every attacker's
+    partners within a cut-off ball of volume v (r + skin; the cohesion range for attackers, the
+    repulsion and damage range for defenders). A dense swarm (the default layout with thousands of
+    attackers) gives a share near 1, where the lists are as large as the pair matrix and far slower.
+    """
+    from .neighbors import interaction_cutoffs
+
+    r_aa, r_ad = interaction_cutoffs(p, kernel_tolerance)
+    with torch.no_grad():
+        lo, hi = x.amin(1), x.amax(1)  # (B, 3)
+        ext = (hi - lo).double()
+        b, n, m = x.shape[0], x.shape[1], s.shape[1]
+        out = 0.0
+        for r, partners in ((r_aa + skin, n), (r_ad + skin, m)):
+            if partners == 0:
+                continue
+            vol = ext.clamp(min=2.0 * r).prod(-1)  # (B,)
+            share = (4.0 / 3.0 * math.pi * r**3 / vol).clamp(max=1.0)
+            out += float((share * partners).sum()) * n
+        return out / max(1, b * n * (n + m))
+
+
+def auto_path(p: Params, x: torch.Tensor, s: torch.Tensor, kernel_tolerance: float, skin: float) -> str:
+    """"auto"'s choice for one configuration: the neighbour path when its estimated work (the lists'
+    size, :func:`neighbor_fraction`, times the cost of a listed pair, :data:`NEIGHBOR_PAIR_COST`) is
+    below the all-pairs kernel's, else all pairs."""
+    cost = NEIGHBOR_PAIR_COST["native" if _native_ok(x) else "torch"]
+    return "neighbor" if neighbor_fraction(p, x, s, kernel_tolerance, skin) * cost < 1.0 else "all_pairs"
 
 
 def evaluate(
@@ -86,6 +130,7 @@ def evaluate(
     kernel_tolerance: float = 1e-6,
     compile: bool = False,
     neighbor_cache=None,
+    skin: float = 1.0,
 ) -> Evaluation:
     """Forces and attrition log-factors of one configuration, by the chosen interaction path.
 
@@ -93,15 +138,19 @@ def evaluate(
         p, x, s, h, c_att, c_def, e_att, e_def: as :func:`evaluate_all_pairs`.
         interaction: "all_pairs" (the reference: every pair, O((N + M)^2) per engagement),
             "neighbor" (cell lists, :func:`swarm_env.sim.kernels.neighbors.evaluate_neighbors`: O(N + M)
-            at constant density) or "auto" (by N + M, see :data:`NEIGHBOR_MIN_AGENTS`).
+            at constant density) or "auto" (all pairs below :data:`NEIGHBOR_MIN_AGENTS` agents, above
+            it the path of less estimated work on this configuration: :func:`auto_path`).
         kernel_tolerance: damage-kernel cut-off of the neighbour path
             (:func:`swarm_env.sim.model.damage_cutoff_sq`).
         compile: run the all-pairs kernel through ``torch.compile`` (:func:`compiled_all_pairs`;
             eager with a warning if that fails).
         neighbor_cache: a :class:`NeighborLists` (Verlet lists reused across calls) for the
             neighbour path; None builds fresh lists.
+        skin: the Verlet skin of the lists (for "auto"'s estimate of their size).
     """
     path = resolve_interaction(interaction, x.shape[1] + s.shape[1], x)
+    if path == "auto":
+        path = auto_path(p, x, s, kernel_tolerance, skin)
     if path == "neighbor":
         # engagements in chunks of about NEIGHBOR_CHUNK_AGENTS agents: the pair arrays of one chunk
         # stay cache-sized, which keeps the cost per agent flat as B grows; one Verlet cache each

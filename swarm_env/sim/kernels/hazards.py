@@ -14,7 +14,6 @@ import math
 import torch
 
 from ..model import LOG_ZERO, Params
-from .torch_pairs import squared_distances
 
 __all__ = ["log1mexp_of_log", "log_hazards", "log_pair_hazard"]
 
@@ -72,9 +71,8 @@ def log_hazards(p: Params, x: torch.Tensor, s: torch.Tensor, h: torch.Tensor, e_
         return log_hvu, None
     if s.shape[1] == 0:
         return log_hvu, torch.full_like(l_hvu, LOG_ZERO)
-    centre = x.mean(1, keepdim=True)  # Gram form on centred coordinates, as in the forward kernel
-    xc, sc = x - centre, s - centre
-    r2 = squared_distances(xc, sc.transpose(1, 2), (xc * xc).sum(-1)).clamp_(min=0.0)
+    d = x[:, :, None, :] - s[:, None, :, :]  # the differences themselves: no cancellation however far
+    r2 = (d * d).sum(-1)
     l_att = log_pair_hazard(_log_weight(e_def, p.lambda_d * p.dt)[:, None, :], r2 * p.kernel_d, p.lambda_d * p.dt)
     return log_hvu, torch.logsumexp(l_att, -1).clamp(min=LOG_ZERO)
 

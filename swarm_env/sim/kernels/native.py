@@ -1,12 +1,12 @@
 """The fused all-pairs kernel in C (forward and backward), built at first use, loaded with ctypes.
 
-The torch kernel of :mod:`swarm_env.sim.model` makes about a dozen passes over the (B, N, N + M) pair
-arrays per evaluation and its backward as many again: on a CPU it is bound by memory traffic and by
-the ~100 operator calls per chunk, not by arithmetic (docs/performance.md). ``_pairs.c`` visits
-every pair once, in registers: the difference vector, 1/r, the pair weight, the force, both damage
-kernels and their log-factors in one loop that the compiler vectorises (AVX2 on x86-64), and the
-backward recomputes what it needs in a second such loop instead of saving pair arrays. Engagements
-are split over ``torch.get_num_threads()`` POSIX threads.
+The torch kernel (:mod:`swarm_env.sim.kernels.torch_pairs`) makes about a dozen passes over the
+(B, N, N + M) pair arrays per evaluation and its backward as many again: on a CPU it is bound by
+memory traffic and by the ~100 operator calls per chunk, not by arithmetic (docs/performance.md).
+``_pairs.c`` visits every pair once, in registers: the difference vector, 1/r, the pair weight, the
+force, both damage kernels and their log-factors in one loop that the compiler vectorises (AVX2 on
+x86-64), and the backward recomputes what it needs in a second such loop instead of saving pair
+arrays. Engagements are split over torch's OpenMP threads.
 
 It is plain C (no Python or torch headers), compiled here with the system C compiler in about a
 second and cached in ``$SWARM_NATIVE_CACHE`` or ``$XDG_CACHE_HOME/swarm_env/native``
@@ -14,14 +14,24 @@ second and cached in ``$SWARM_NATIVE_CACHE`` or ``$XDG_CACHE_HOME/swarm_env/nati
 build uses ``-march=native``; a home shared between different machines gets one build per CPU
 type). The file is written under a temporary name and renamed, so concurrent first uses are safe.
 
+A library is loaded only under the project's one trust rule (:mod:`swarm_env.files`): a regular
+file of this user's that nobody else can write, in a folder of the same kind, whose SHA-256 is the
+one recorded at its build; the file that is loaded is the open file that was checked. A cache folder
+that breaks the rule is not used, and a library that does (planted, damaged, a link) is removed and
+built again; see :func:`build`.
+
+Every entry point checks its arguments (shape, dtype, device, batch; :func:`check_inputs`) before
+any C call: the C code trusts them.
+
 :func:`available` says whether it is in use; without a C compiler, where the build fails, or with
-``SWARM_NO_NATIVE=1``, :mod:`swarm_env.sim.model` runs its torch kernel instead (the same results to
-float rounding; the test suite checks the two against each other and against the float64
-reference) and :func:`status` says why. Nothing here is ever needed for correctness.
+``SWARM_NO_NATIVE=1``, the torch kernel runs instead (the same results to float rounding; the test
+suite checks the two against each other and against the float64 reference) and :func:`status` says
+why. Nothing here is ever needed for correctness.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
@@ -36,9 +46,11 @@ from pathlib import Path
 
 import torch
 
+from ...files import TrustedFile, make_private_dir, open_trusted, sha256_file
 from ..model import ERFC_CAP
 
-__all__ = ["PairKernel", "available", "backward", "build", "cache_dir", "forward", "status"]
+__all__ = ["PairKernel", "available", "backward", "build", "cache_dir", "check_inputs", "forward", "library_name",
+           "open_verified", "status"]
 
 log = logging.getLogger("swarm_env")
 
@@ -98,62 +110,153 @@ def _cpu_signature() -> str:
     return f"{platform.machine()} {platform.processor()}"
 
 
-def _run(cmd: list[str]) -> tuple[bool, str]:
+def _run(cmd: list[str], cwd: str | None = None) -> tuple[bool, str]:
     try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=cwd)
     except (OSError, subprocess.SubprocessError) as e:
         return False, str(e)
     return done.returncode == 0, (done.stderr or done.stdout).strip()
 
 
+def library_name() -> str:
+    """The file name of this build of the kernel: ``pairs-<key>.so``, the key hashing the sources, the
+    compiler and its version, the flags, the CPU's feature flags, the ABI and the platform."""
+    cc = _compiler()
+    _, version = _run([cc, "--version"]) if cc else (False, "")
+    key = hashlib.sha256()
+    for part in (*_sources().values(), (cc or "").encode(), version.encode(),
+                 repr((_COMPILE_FLAGS, _LINK_FLAGS, _variants())).encode(), _cpu_signature().encode(), str(_ABI).encode(),
+                 platform.platform().encode()):
+        key.update(part)
+        key.update(b"\0")
+    return f"pairs-{key.hexdigest()[:20]}{'.dll' if os.name == 'nt' else '.so'}"
+
+
+def _sources() -> dict[str, bytes]:
+    pkg = resources.files(__package__)
+    return {name: pkg.joinpath(name).read_bytes() for name in _SOURCES}
+
+
+def _digest_path(lib: Path) -> Path:
+    return lib.with_name(lib.name + ".sha256")
+
+
+def open_verified(lib: Path) -> TrustedFile | None:
+    """The library ``lib`` opened for loading if it passes the trust rule
+    (:func:`swarm_env.files.open_trusted`: a regular file of this user's, writable by nobody else, in
+    a folder of the same kind) and its content is the one recorded at its build (its SHA-256 beside
+    it, in a trusted file too); None otherwise: a damaged, planted or linked file is never loaded."""
+    lib_file = open_trusted(lib)
+    if lib_file is None:
+        return None
+    digest = open_trusted(_digest_path(lib))
+    try:
+        want = os.read(digest.fd, 128).decode("ascii", "replace").strip() if digest is not None else ""
+        if want and lib_file.sha256() == want:
+            return lib_file
+    finally:
+        if digest is not None:
+            digest.close()
+    lib_file.close()
+    return None
+
+
+def _candidate_dirs() -> list[Path]:
+    """The cache folder, then this user's folder under the temp directory."""
+    return [cache_dir(), Path(tempfile.gettempdir()) / f"swarm_env-native-{_user()}"]
+
+
+def _discard(path: Path) -> None:
+    """Remove a library (or its digest) that failed the checks: a link, a file another user may have
+    written, or a damaged one. It is rebuilt, never loaded."""
+    for p in (path, _digest_path(path)):
+        with contextlib.suppress(FileNotFoundError, IsADirectoryError, PermissionError):
+            p.unlink()
+
+
 def build() -> Path:
-    """Compile ``_pairs.c`` into the cache (a no-op when that build is there) and return its path.
+    """Compile the kernel into a private cache folder (a no-op when a verified build is there) and return its path.
+
+    The folder is ``$SWARM_NATIVE_CACHE`` or ``~/.cache/swarm_env/native`` if it is a private folder
+    of this user's (created with mode 0700), else ``$TMPDIR/swarm_env-native-<uid>`` under the same
+    rule (refused when another user created it), else a fresh private folder of this process. A
+    library found there is used only if :func:`open_verified` accepts it; one that does not (damaged,
+    planted, a link) is removed and built again. The file and its digest are written under temporary
+    names and renamed, so concurrent first uses are safe and a failed build leaves nothing behind.
 
     Raises:
-        RuntimeError: no C compiler, or the compiler failed (its message included).
+        RuntimeError: no C compiler, or the compiler failed (its message included), or no folder
+            could hold the library.
     """
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (looked for $CC, cc, gcc, clang)")
-    pkg = resources.files(__package__)
-    src = {name: pkg.joinpath(name).read_bytes() for name in _SOURCES}
-    ok, version = _run([cc, "--version"])
-    key = hashlib.sha256()
-    for part in (*src.values(), cc.encode(), version.encode(), repr((_COMPILE_FLAGS, _LINK_FLAGS, _variants())).encode(),
-                 _cpu_signature().encode(), str(_ABI).encode(), platform.platform().encode()):
-        key.update(part)
-        key.update(b"\0")
-    name = f"pairs-{key.hexdigest()[:20]}{'.dll' if os.name == 'nt' else '.so'}"
-    out_dir = cache_dir()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        if not os.access(out_dir, os.W_OK):
-            raise PermissionError(f"{out_dir} is not writable")
-    except OSError as e:  # a read-only home: a private folder under the temp directory
-        log.info("swarm_env: %s; building the native kernel under the temp directory", e)
-        out_dir = Path(tempfile.gettempdir()) / f"swarm_env-native-{_user()}"
-        out_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
-    lib = out_dir / name
-    if lib.exists():
+    name = library_name()
+    why = []
+    for folder in _candidate_dirs():
+        try:
+            make_private_dir(folder)
+        except PermissionError as exc:
+            why.append(str(exc))
+            log.info("swarm_env: %s; trying the next folder for the native kernel", exc)
+            continue
+        lib = folder / name
+        found = open_verified(lib)
+        if found is not None:
+            found.close()
+            return lib
+        _discard(lib)
+        try:
+            _compile(cc, lib)
+        except OSError as exc:  # a full disk, a read-only folder: the next folder
+            why.append(f"{folder}: {exc}")
+            continue
         return lib
+    folder = Path(tempfile.mkdtemp(prefix=f"swarm_env-native-{_user()}-"))  # private (0700), new, this process's
+    lib = folder / name
+    try:
+        _compile(cc, lib)
+    except OSError as exc:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise RuntimeError(f"no folder could hold the native kernel ({'; '.join([*why, str(exc)])})") from None
+    return lib
+
+
+def _compile(cc: str, lib: Path) -> None:
+    """Build the library into ``lib`` (and its digest beside it), atomically; raises RuntimeError when
+    the compiler fails, OSError when the folder cannot take the files (nothing is left behind)."""
     with tempfile.TemporaryDirectory(prefix="swarm-native-") as tmp:
-        for name, data in src.items():
-            Path(tmp, name).write_bytes(data)
-        obj, so = os.path.join(tmp, "pairs.o"), os.path.join(tmp, "pairs.so")
+        for fname, data in _sources().items():
+            Path(tmp, fname).write_bytes(data)
         msg = ""
         for arch, omp in _variants():  # the fastest build this compiler makes
-            ok, msg = _run([cc, *_COMPILE_FLAGS, *arch, *omp, "-c", os.path.join(tmp, "_pairs.c"), "-o", obj])
+            # relative names in a fixed layout: the same inputs give the same bytes (concurrent builds agree)
+            ok, msg = _run([cc, *_COMPILE_FLAGS, *arch, *omp, "-c", "_pairs.c", "-o", "pairs.o"], cwd=tmp)
             if ok:
-                ok, msg = _run([cc, *_LINK_FLAGS, *omp, obj, "-o", so, "-lm"])
+                ok, msg = _run([cc, *_LINK_FLAGS, *omp, "pairs.o", "-o", "pairs.so", "-lm"], cwd=tmp)
             if ok:
                 break
         else:
             raise RuntimeError(f"{cc} failed to build the native kernel: {msg[-2000:]}")
-        fd, part = tempfile.mkstemp(dir=out_dir, prefix=".pairs-", suffix=".part")
-        os.close(fd)
-        shutil.copyfile(so, part)
-        os.replace(part, lib)  # atomic: a concurrent first use sees either nothing or the whole file
-    return lib
+        so = Path(tmp, "pairs.so")
+        _install(so.read_bytes(), _digest_path(lib), text=True, digest=sha256_file(so))
+        _install(so.read_bytes(), lib)
+
+
+def _install(data: bytes, dest: Path, text: bool = False, digest: str = "") -> None:
+    """Write ``data`` (or, with ``text``, the ``digest``) to ``dest`` via a private temporary file and a rename."""
+    fd, part = tempfile.mkstemp(dir=dest.parent, prefix=".pairs-", suffix=".part")
+    try:
+        os.fchmod(fd, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(digest.encode() + b"\n" if text else data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(part, dest)  # atomic: a concurrent first use sees either nothing or the whole file
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(part)
+        raise
 
 
 def _torch_uses_libgomp() -> bool:
@@ -186,7 +289,9 @@ def _load() -> ctypes.CDLL | None:
             _state["reason"] = "disabled by SWARM_NO_NATIVE"
             return None
         try:
-            lib = ctypes.CDLL(str(build()))
+            path = build()
+            with open_verified(path) or _refused(path) as checked:
+                lib = ctypes.CDLL(checked.path)  # exactly the file that was checked
             if lib.swarm_pairs_abi() != _ABI:
                 raise RuntimeError("the cached library has another ABI version")
             for suf in ("_f32", "_f64"):
@@ -201,6 +306,10 @@ def _load() -> ctypes.CDLL | None:
             return None
         _state["lib"], _state["reason"] = lib, "in use"
         return lib
+
+
+def _refused(path: Path):
+    raise RuntimeError(f"{path} does not pass the checks for a library to load")
 
 
 def available() -> bool:
@@ -243,21 +352,71 @@ def _suffix(dtype: torch.dtype) -> str:
     return "_f32" if dtype == torch.float32 else "_f64"
 
 
+_INPUTS = ("x", "s", "h", "c_att", "c_def", "e_att", "e_def")
+_GRADS = ("g_force", "g_log_att", "g_log_def", "g_log_hvu")
+
+
+def check_inputs(x, s, h, c_att, c_def, e_att, e_def) -> tuple[int, int, int]:
+    """(B, N, M) of the kernel's inputs, after checking every argument (the C code trusts them).
+
+    Raises:
+        TypeError: an argument that is not a tensor.
+        ValueError: naming the argument: not on the CPU (meta tensors included), not float32 or
+            float64, a dtype other than ``x``'s, or a shape other than x (B, N, 3), s (B, M, 3),
+            h (B, 3), c_att and e_att (B, N), c_def and e_def (B, M).
+    """
+    args = dict(zip(_INPUTS, (x, s, h, c_att, c_def, e_att, e_def)))
+    for name, t in args.items():
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"native kernel: {name} must be a tensor, got {type(t).__name__}")
+        if t.device.type != "cpu":
+            raise ValueError(f"native kernel: {name} is on {t.device}; the native kernel runs on the CPU")
+        if t.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"native kernel: {name} has dtype {t.dtype}; expected float32 or float64")
+        if t.dtype != x.dtype:
+            raise ValueError(f"native kernel: {name} has dtype {t.dtype}, x has {x.dtype}: give every input one dtype")
+    if x.dim() != 3 or x.shape[2] != 3:
+        raise ValueError(f"native kernel: x must have shape (B, N, 3), got {tuple(x.shape)}")
+    b, n = x.shape[0], x.shape[1]
+    m = s.shape[1] if s.dim() == 3 else -1
+    want = {"s": (b, m, 3), "h": (b, 3), "c_att": (b, n), "c_def": (b, m), "e_att": (b, n), "e_def": (b, m)}
+    for name, shape in want.items():
+        if tuple(args[name].shape) != shape or m < 0:
+            raise ValueError(f"native kernel: {name} must have shape {shape if m >= 0 else '(B, M, 3)'} "
+                             f"(x is {tuple(x.shape)}), got {tuple(args[name].shape)}")
+    return b, n, m
+
+
+def _check_grads(b: int, n: int, m: int, dtype: torch.dtype, grads) -> None:
+    for name, g, shape in zip(_GRADS, grads, ((b, n, 3), (b, n), (b, m), (b,))):
+        if g is None:
+            continue
+        if not isinstance(g, torch.Tensor) or g.device.type != "cpu" or tuple(g.shape) != shape:
+            raise ValueError(f"native kernel: the output gradient {name} must be a CPU tensor of shape {shape}, got "
+                             f"{getattr(g, 'device', type(g).__name__)} {tuple(getattr(g, 'shape', ()))}")
+        if not g.is_floating_point():
+            raise ValueError(f"native kernel: the output gradient {name} has dtype {g.dtype}; expected {dtype}")
+
+
 def forward(p, x, s, h, c_att, c_def, e_att, e_def):
     """(force (B, N, 3), log_att (B, N), log_def (B, M), log_hvu (B,)): as :func:`swarm_env.sim.kernels.torch_pairs.forward`.
 
-    Inputs: CPU tensors of one dtype (float32 or float64); made contiguous here. No autograd.
+    Inputs: CPU tensors of one dtype (float32 or float64) of the shapes :func:`check_inputs` names
+    (any strides: they are made contiguous here). No autograd.
     """
+    check_inputs(x, s, h, c_att, c_def, e_att, e_def)
     return _forward(p, [t.detach().contiguous() for t in (x, s, h, c_att, c_def, e_att, e_def)])
 
 
 def _forward(p, ins):
-    """:func:`forward` on inputs already detached and contiguous."""
-    lib = _load()
+    """:func:`forward` on inputs already checked, detached and contiguous."""
     x, s = ins[0], ins[1]
     b, n, m = x.shape[0], x.shape[1], s.shape[1]
     force = x.new_empty((b, n, 3))
     log_att, log_def, log_hvu = x.new_empty((b, n)), x.new_empty((b, m)), x.new_empty((b,))
+    if b == 0 or n == 0:  # nothing to evaluate (and nothing for the C code to read)
+        return force, log_att, log_def.zero_(), log_hvu.zero_()
+    lib = _library()
     fn = getattr(lib, "pairs_forward" + _suffix(x.dtype))
     rc = fn(_params(p, x.dtype), b, n, m, *(t.data_ptr() for t in ins),
             force.data_ptr(), log_att.data_ptr(), log_def.data_ptr(), log_hvu.data_ptr(), _threads(b, n, m))
@@ -267,13 +426,18 @@ def _forward(p, ins):
 
 
 def backward(p, ins, g_force, g_log_att, g_log_def, g_log_hvu):
-    """The vector-Jacobian product of :func:`forward` at the (contiguous) inputs ``ins``: the seven
-    gradients (x, s, h, c_att, c_def, e_att, e_def); a None output gradient counts as zero."""
-    lib = _load()
-    x, s = ins[0], ins[1]
-    b, n, m = x.shape[0], x.shape[1], s.shape[1]
-    zero = lambda shape, g: x.new_zeros(shape) if g is None else g.to(x.dtype).contiguous()  # noqa: E731
-    gs_in = [zero((b, n, 3), g_force), zero((b, n), g_log_att), zero((b, m), g_log_def), zero((b,), g_log_hvu)]
+    """The vector-Jacobian product of :func:`forward` at the inputs ``ins``: the seven gradients
+    (x, s, h, c_att, c_def, e_att, e_def); a None output gradient counts as zero."""
+    b, n, m = check_inputs(*ins)
+    grads = (g_force, g_log_att, g_log_def, g_log_hvu)
+    _check_grads(b, n, m, ins[0].dtype, grads)
+    ins = [t.detach().contiguous() for t in ins]
+    x = ins[0]
+    if b == 0 or n == 0:
+        return [torch.zeros_like(t) for t in ins]
+    lib = _library()
+    zero = lambda shape, g: x.new_zeros(shape) if g is None else g.detach().to(x.dtype).contiguous()  # noqa: E731
+    gs_in = [zero(shape, g) for shape, g in zip(((b, n, 3), (b, n), (b, m), (b,)), grads)]
     outs = [torch.empty_like(t) for t in ins]
     fn = getattr(lib, "pairs_backward" + _suffix(x.dtype))
     rc = fn(_params(p, x.dtype), b, n, m, *(t.data_ptr() for t in ins), *(g.data_ptr() for g in gs_in),
@@ -283,11 +447,19 @@ def backward(p, ins, g_force, g_log_att, g_log_def, g_log_hvu):
     return outs
 
 
+def _library() -> ctypes.CDLL:
+    lib = _load()
+    if lib is None:
+        raise RuntimeError(f"the native pair kernel is not available ({_state['reason']})")
+    return lib
+
+
 class PairKernel(torch.autograd.Function):
     """:func:`forward` with :func:`backward` as its gradient (first order: ``create_graph`` is refused)."""
 
     @staticmethod
     def forward(ctx, p, x, s, h, c_att, c_def, e_att, e_def):
+        check_inputs(x, s, h, c_att, c_def, e_att, e_def)
         ins = [t.detach().contiguous() for t in (x, s, h, c_att, c_def, e_att, e_def)]
         ctx.p = p
         ctx.save_for_backward(*ins)

@@ -24,8 +24,8 @@ import torch
 from ..model import ERFC_CAP, Params
 from .shared import Evaluation
 
-__all__ = ["CHUNK_ELEMENTS_PER_THREAD", "PairKernel", "chunk_size", "evaluate", "evaluate_traced", "forward",
-           "forward_traced", "release_scratch", "squared_distances"]
+__all__ = ["CHUNK_ELEMENTS_PER_THREAD", "GRAM_ERROR_BOUND", "PairKernel", "chunk_size", "evaluate", "evaluate_traced",
+           "forward", "forward_traced", "needs_differences", "release_scratch", "squared_distances"]
 
 # Elements of one (chunk, N, N + M) pair block per torch thread. Measured (paper_100v25, P2, float32,
 # B = 1024, benchmarks/bench_sim.py's state, 2-core AMD EPYC with 512 KB L2 per core and a shared
@@ -48,10 +48,28 @@ def evaluate(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
     args = (x, s, h, c_att, c_def, e_att, e_def)
     if torch.compiler.is_compiling():
         return evaluate_traced(p, *args)
+    if x.numel() and needs_differences(x, s, h):  # a point far from the rest: no Gram form (autograd differentiates)
+        return Evaluation(*forward_traced(p, *args, differences=True))
     if torch.is_grad_enabled() and any(t.requires_grad for t in args):
         return Evaluation(*PairKernel.apply(p, *args))
     with torch.no_grad():
         return Evaluation(*forward(p, *args)[0])
+
+
+# The Gram form's rounding error in r^2 is about 4 eps scale^2, scale the largest coordinate after
+# centring on the swarm: below this bound (scale ~ 320 in float32, 7.5e6 in float64; an engagement
+# spans ~100) it is far below every length of the model; above it (a straggler far from the swarm)
+# :func:`evaluate` forms the differences directly.
+GRAM_ERROR_BOUND = 0.05
+
+
+def needs_differences(x, s, h) -> bool:
+    """Whether the Gram form would lose the squared distances of this chunk to cancellation."""
+    centre = x.mean(1, keepdim=True)
+    scale = torch.maximum((x - centre).abs().amax(), (h[:, None, :] - centre).abs().amax())
+    if s.numel():
+        scale = torch.maximum(scale, (s - centre).abs().amax())
+    return bool(4.0 * torch.finfo(x.dtype).eps * scale * scale > GRAM_ERROR_BOUND)
 
 
 def evaluate_traced(p: Params, x, s, h, c_att, c_def, e_att, e_def) -> Evaluation:
@@ -301,12 +319,22 @@ class PairKernel(torch.autograd.Function):
         return None, g_x, g_s, g_h, g_ca, g_cd, g_ea, g_ed
 
 
-def forward_traced(p: Params, x, s, h, c_att, c_def, e_att, e_def):
+def forward_traced(p: Params, x, s, h, c_att, c_def, e_att, e_def, differences: bool = False):
     """:func:`forward` written for ``torch.compile``: the same formulas, out of place, the
-    masks as ``torch.where``; differentiable by autograd (AOTAutograd derives the backward)."""
+    masks as ``torch.where``; differentiable by autograd (AOTAutograd derives the backward).
+
+    ``differences=True`` forms the difference vectors x_i - y_j (a (B, N, K, 3) array) instead of the
+    Gram form, in the original coordinates: exact however far apart the points are (the Gram form
+    cancels catastrophically when one point is far from the others: :func:`needs_differences`).
+    """
     n, m = x.shape[1], s.shape[1]
     xc, yt, a = _others(p, x, s, h, c_att, c_def)
-    r2 = squared_distances(xc, yt)
+    if differences:
+        y = torch.cat([x, s, h[:, None, :]], 1)  # (B, K, 3), not centred
+        d = x[:, :, None, :] - y[:, None, :, :]  # (B, N, K, 3)
+        r2 = (d * d).sum(-1)
+    else:
+        r2 = squared_distances(xc, yt)
     k = r2.shape[2]
     col = torch.arange(k, device=x.device)
     # per column: the cut-off on 1/r (the HVU has none) and r0 (the HVU's p = 1/r has none)
@@ -317,8 +345,11 @@ def forward_traced(p: Params, x, s, h, c_att, c_def, e_att, e_def):
     v = torch.where(diag | (v <= cut), 0.0, v)
     v2 = v * v
     pw = torch.where(col == n + m, v, v2 - r0 * v2 * v)
-    agg = torch.bmm(pw, torch.cat([yt * a[:, None], a[:, None]], 1).transpose(1, 2))  # (B, N, 4)
-    force = xc * agg[..., 3:] - agg[..., :3]
+    if differences:
+        force = torch.einsum("bnk,bnkc->bnc", pw * a[:, None, :], d)
+    else:
+        agg = torch.bmm(pw, torch.cat([yt * a[:, None], a[:, None]], 1).transpose(1, 2))  # (B, N, 4)
+        force = xc * agg[..., 3:] - agg[..., :3]
 
     cap = ERFC_CAP.get(r2.dtype, 8.0)
     wd, wa = _damage_weights(p, e_att, e_def)

@@ -246,15 +246,23 @@ def test_auto_selection_and_scenario_fields():
     assert Simulator("paper_100v25").interaction == "all_pairs"  # existing scenarios keep the reference
     from swarm_env.sim.kernels import NEIGHBOR_MIN_AGENTS_NATIVE, native_kernel_active
 
-    # the break-even of the kernel that runs (the native one where it builds)
-    n_big = NEIGHBOR_MIN_AGENTS_NATIVE if native_kernel_active() else NEIGHBOR_MIN_AGENTS
-    big = load_scenario("paper_100v25", n_attackers=n_big, n_defenders=0)
-    assert Simulator(big).interaction == "neighbor"
+    # from the minimum size of the kernel that runs (the native one where it builds), auto decides per
+    # configuration by the estimated work: a sparse large swarm takes the lists, a dense one all pairs
+    n_big = 4 * (NEIGHBOR_MIN_AGENTS_NATIVE if native_kernel_active() else NEIGHBOR_MIN_AGENTS)
+    k = (n_big / 100) ** (1 / 3)
+    sparse = load_scenario("paper_100v25", n_attackers=n_big, n_defenders=0, attacker_spread=10 * k)
+    big = Simulator(sparse)
+    assert big.interaction == "auto"
+    big.reset()
+    assert big.interaction_path() == "neighbor"
+    dense = Simulator(sparse.replace(attacker_spread=10.0))
+    dense.reset()
+    assert dense.interaction_path() == "all_pairs"  # every attacker within range of most others
     if native_kernel_active():
         mid = load_scenario("paper_100v25", n_attackers=NEIGHBOR_MIN_AGENTS, n_defenders=0)
         assert Simulator(mid).interaction == "all_pairs"
         assert Simulator(mid, dtype=torch.float64).interaction == "all_pairs"
-    assert Simulator(big.replace(interaction="all_pairs")).interaction == "all_pairs"
+    assert Simulator(sparse.replace(interaction="all_pairs")).interaction == "all_pairs"
     assert Simulator(load_scenario("small_20v5", interaction="neighbor")).interaction == "neighbor"
     for bad in (dict(interaction="grid"), dict(kernel_tolerance=0.0), dict(kernel_tolerance=0.5),
                 dict(neighbor_skin=-1.0), dict(kernel_tolerance="tiny")):
@@ -323,13 +331,13 @@ def test_auto_break_even_follows_the_pair_kernel():
 
     cpu32 = torch.empty(0)
     n = NEIGHBOR_MIN_AGENTS
-    assert resolve_interaction("auto", n) == "neighbor"  # no tensor: the torch kernel's break-even
-    want = "all_pairs" if kernels.native_kernel_active(cpu32) else "neighbor"
+    assert resolve_interaction("auto", n) == "auto"  # no tensor: the torch kernel's minimum
+    want = "all_pairs" if kernels.native_kernel_active(cpu32) else "auto"
     assert resolve_interaction("auto", n, cpu32) == want
-    assert resolve_interaction("auto", NEIGHBOR_MIN_AGENTS_NATIVE, cpu32) == "neighbor"
+    assert resolve_interaction("auto", NEIGHBOR_MIN_AGENTS_NATIVE, cpu32) == "auto"
     old = kernels.use_native_kernel(False)
     try:
-        assert resolve_interaction("auto", n, cpu32) == "neighbor"
+        assert resolve_interaction("auto", n, cpu32) == "auto"
     finally:
         kernels.use_native_kernel(old)
     assert resolve_interaction("all_pairs", 10**6, cpu32) == "all_pairs"
