@@ -10,13 +10,13 @@ OUT    ?= runs/demo
 WHEEL_DIR  := build/wheel
 WHEEL_VENV := build/wheel-venv
 
-.PHONY: install demo test test-all lint bench clean wheel-smoke chromium bench-venvs
+.PHONY: install demo test test-all lint bench clean wheel-smoke docs bench-venvs
 
 $(STAMP): pyproject.toml setup.py
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet torch==2.13.0 -e '.[dev,ray,integrations]'
+	$(BIN)/python -m pip install --quiet torch==2.13.0 -e '.[dev,ray,integrations,docs]'
 	@touch $(STAMP)
 
 install: $(STAMP)
@@ -26,20 +26,18 @@ demo: $(STAMP)
 
 # ruff, the test suite (the `integrations` group with the real client libraries included),
 # then a wheel installed into a fresh venv and used from outside the checkout
-test: $(STAMP) chromium
+test: $(STAMP)
 	$(BIN)/python -m ruff check .
 	$(BIN)/python -m pytest -q
+	$(MAKE) --no-print-directory docs
 	$(MAKE) --no-print-directory wheel-smoke
 
-test-all: $(STAMP) chromium
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ""
 
-# Debian's chromium for the headless-browser test of the HTML replay (quietly; skipped where
-# there is no apt-get or no permission, the test then skips)
-chromium:
-	@test -x /usr/bin/chromium || ! command -v apt-get >/dev/null || \
-	  { apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } || \
-	  echo "chromium not installed (apt-get failed): the browser test will skip"
+# the documentation site, strict: a broken link, a missing page or an unresolved API name fails
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/python -m mkdocs build --strict --quiet
 
 # A plain (non-editable) install, as a new user gets it: build the wheel, install it with torch's
 # CPU wheel (pinned, from disk) into a fresh venv, run tests/integrations/wheel_smoke.py from an

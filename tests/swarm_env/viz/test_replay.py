@@ -120,7 +120,9 @@ def test_missing_mp4_writer_fails_before_simulating(tmp_path, capsys, monkeypatc
 def browser():
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install playwright)")
     if not Path(CHROMIUM).exists():
-        pytest.skip(f"no Chromium at {CHROMIUM} (apt-get install chromium)")
+        # the test suite never installs a browser (make test changes nothing outside the checkout)
+        pytest.skip(f"no Chromium at {CHROMIUM}: install one (e.g. apt-get install chromium, or "
+                    "`python -m playwright install chromium` and put it on PATH) to run the browser test")
     with sync_api.sync_playwright() as p:
         b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         yield b
