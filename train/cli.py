@@ -4,6 +4,10 @@ Each subcommand is a module in :mod:`train.commands` defining ``NAME``, ``HELP``
 ``add_arguments(parser)`` and ``run(args) -> int``; the modules are discovered, so adding a
 subcommand is adding a file. Subcommands are thin: parse, load config, call the library,
 write results.
+
+The command modules import torch, the simulator and the trainers inside ``run``, never at module
+level: ``swarm --help``, ``swarm X --help`` and argument errors answer without them
+(``tests/train/test_first_minutes.py`` checks it).
 """
 
 from __future__ import annotations
@@ -16,8 +20,7 @@ import sys
 from collections.abc import Sequence
 
 from . import commands
-from .commands._args import HelpFormatter
-from .runs import command_line
+from .commands._args import HelpFormatter, Parser
 
 
 def _discover() -> dict[str, object]:
@@ -31,11 +34,11 @@ def _discover() -> dict[str, object]:
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="swarm",
         description="Adversarial swarm engagements with attrition: simulate, optimise, train, evaluate, compare.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
     mods = _discover()
     for name, mod in mods.items():
@@ -77,7 +80,10 @@ def error_message(exc: BaseException) -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; returns its exit code: 0, 2 for a user error (one line, no traceback),
     130 after Ctrl-C (one line, plus what the command left behind: ``args.on_interrupt``, a text a
-    command sets once it knows, e.g. ``resume with: swarm train --resume RUN``)."""
+    command sets once it knows, e.g. ``resume with: swarm train --resume RUN``, or a function that
+    returns it when the interrupt comes)."""
+    from .runs import command_line
+
     parser, mods = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
@@ -86,7 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         with command_line(["swarm", *argv]):  # what every run folder's command.txt records
             return int(mods[args.command].run(args) or 0)
     except KeyboardInterrupt:
-        hint = f"; {args.on_interrupt}" if args.on_interrupt else ""
+        note = args.on_interrupt() if callable(args.on_interrupt) else args.on_interrupt
+        hint = f"; {note}" if note else ""
         print(f"\nswarm {args.command}: interrupted{hint}", file=sys.stderr)
         return 130
     except Exception as exc:

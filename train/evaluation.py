@@ -29,7 +29,18 @@ import torch
 from swarm_env import Rollout, Scenario, Simulator, initial_layout, layout_set, load_scenario
 from swarm_env.sim.stats import SurvivalCurves, mean_interval, survival_curves, wilson_interval
 
-__all__ = ["evaluate_controller", "layout_set", "summary"]  # layout_set: swarm_env.layout_set, re-exported
+__all__ = ["check_batch", "evaluate_controller", "layout_set", "summary"]  # layout_set: swarm_env.layout_set, re-exported
+
+
+def check_batch(scenario: Scenario, batch: int, label: str, dtype: torch.dtype = torch.float32,
+                record_positions: bool = False, what: str = "the batch", unit: str = "") -> None:
+    """Refuse a batch of ``batch`` engagements of ``scenario`` that this machine's memory cannot hold
+    (:mod:`train.limits`: a one-line error naming ``label``, e.g. ``--runs 1000000000000``, the estimate
+    and the largest batch that fits), before anything is allocated."""
+    from .limits import check_memory, rollout_bytes
+
+    itemsize = torch.empty((), dtype=dtype).element_size()
+    check_memory(label, batch, rollout_bytes(scenario, itemsize, record_positions), what, unit=unit)
 
 
 def evaluate_controller(
@@ -92,6 +103,7 @@ def evaluate_controller(
         batch = per_layout * len(attacker_layouts)
     else:
         batch = runs if (mode == "P0" or layout_seed is None) else 1
+    check_batch(sc, batch, f"an evaluation of {batch} engagements", dtype, record_positions)
     t0 = time.perf_counter()
     sim = Simulator(sc, batch_size=batch, seed=seed, dtype=dtype)
     if attacker_layouts is not None:

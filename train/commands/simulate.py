@@ -20,15 +20,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-import torch
-
-from agents import resolve_controller
-from agents.policy import SB3_ZIP_NOTE
-from swarm_env import MODES
-from swarm_env.viz.plots import plot_survival
-
-from ..runs import incomplete, make_run_dir, write_curves_csv, write_json
-from ._args import add_no_progress, add_set, add_threads, load_scenario_set, positive_int
+from ._args import MODES, SB3_ZIP_NOTE, add_no_progress, add_set, add_threads, load_scenario_set, positive_int, seed
 from ._progress import Counted, options, step_bar
 
 NAME = "simulate"
@@ -40,10 +32,11 @@ CONTROLLER_HELP = ("controller: stationary, greedy, screen, random, a trajectory
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="small_20v5", help="scenario name or YAML path")
     p.add_argument("--mode", default="P0", choices=[*MODES, "all"], help="model mode, or 'all' for P0-P3")
-    p.add_argument("--runs", type=positive_int, default=200, help="P0 realisations (deterministic modes run once)")
+    p.add_argument("--runs", type=positive_int, default=200, help="P0 realisations (deterministic modes run once); at "
+                   "most what this machine's memory holds (the error says how many)")
     p.add_argument("--controller", default="stationary", help=f"{CONTROLLER_HELP} ({SB3_ZIP_NOTE})")
-    p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
-    p.add_argument("--layout-seed", type=int, default=0, help="seed of the initial layout shared by all runs")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the P0 draws (0 to 2**63 - 1)")
+    p.add_argument("--layout-seed", type=seed, default=0, help="seed of the initial layout shared by all runs")
     add_set(p)
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="precision")
     p.add_argument("--out", default="runs/simulate", help="output folder")
@@ -52,12 +45,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from train.evaluation import evaluate_controller, summary
+    import torch
 
-    torch.set_num_threads(args.threads)
+    from agents import resolve_controller
+    from swarm_env.viz.plots import plot_survival
+    from train.evaluation import check_batch, evaluate_controller, summary
+
+    from ..runs import incomplete, make_run_dir, write_curves_csv, write_json
+    from ._args import set_threads
+
+    set_threads(args.threads)
     scenario, _ = load_scenario_set(args.scenario, args.overrides)
     dtype = getattr(torch, args.dtype)
     modes = list(MODES) if args.mode == "all" else [args.mode]
+    check_batch(scenario, args.runs if "P0" in modes else 1, f"--runs {args.runs}", dtype=dtype)
     out = make_run_dir(args.out, {"simulate": options(args), "scenario": scenario.to_dict()}, seed=args.seed)
     controller = resolve_controller(args.controller, scenario)
     results, curves = {}, {}
@@ -81,11 +82,11 @@ def run(args: argparse.Namespace) -> int:
 
 def _print_table(scenario, results: dict[str, dict[str, Any]]) -> None:
     print(f"\n{scenario.name}: N={scenario.n_attackers} attackers, M={scenario.n_defenders} defenders, t_f={scenario.t_final}")
-    print(f"{'mode':<5} {'runs':>5} {'HVU survival at t_f':>28} {'attackers left':>15} {'defenders left':>15}")
+    print(f"{'mode':<5} {'runs':>5} {'HVU survival at t_f':>28} {'attackers destroyed':>20} {'defenders lost':>15}")
     for mode, r in results.items():
         h = r["hvu_survival"]
         hvu = f"{h['mean']:.3f}" + (f" [{h['lo']:.3f}, {h['hi']:.3f}]" if mode == "P0" else "")
-        att = scenario.n_attackers - r["attackers_destroyed"]["mean"]
-        dfd = scenario.n_defenders - r["defenders_lost"]["mean"]
-        print(f"{mode:<5} {r['runs']:>5} {hvu:>28} {att:>15.2f} {dfd:>15.2f}")
+        att = r["attackers_destroyed"]["mean"]
+        dfd = r["defenders_lost"]["mean"]
+        print(f"{mode:<5} {r['runs']:>5} {hvu:>28} {att:>20.2f} {dfd:>15.2f}")
     print()
