@@ -179,8 +179,10 @@ def test_a_non_finite_state_is_a_clear_error(path):
     sim = Simulator(load_scenario("small_20v5", t_final=5.0), batch_size=3, seed=0)
     st0 = sim.reset()
     pos = st0.attacker_pos.clone()
-    pos[1, 4, 0] = float("nan")
+    # set_state refuses a NaN (tests/swarm_env/sim/test_hardening_sim.py): one that appears in the
+    # simulator's own state afterwards (here written into its tensor in place) is caught by the step
     sim.set_state(replace(st0, attacker_pos=pos))
+    sim.state.attacker_pos[1, 4, 0] = float("nan")
     with pytest.raises(NonFiniteStateError, match=r"engagement\(s\) \[1\] became NaN or infinite"):
         if path == "step_many":
             sim.step_many(None, n=2)
