@@ -11,16 +11,26 @@
 
 :func:`resolve_controller` turns a user's ``--controller`` spec (a name, a trajectory file, a
 training run folder or model file) into one of them.
+
+The heuristics are imported on first use (:func:`swarm_env._compat.lazy`), so ``import agents`` (and
+``agents.spec``, which the training configs read) costs no torch import.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from swarm_env import _compat
 
-from .heuristics import GreedyPursuit, RandomController, ScreenFormation
 from .registry import available_names, register_name, register_resolver, resolve_controller
+
+__getattr__, __dir__ = _compat.lazy(__name__, {"GreedyPursuit": "agents.heuristics",
+                                               "RandomController": "agents.heuristics",
+                                               "ScreenFormation": "agents.heuristics"}, globals())
+
+if TYPE_CHECKING:
+    from .heuristics import GreedyPursuit, RandomController, ScreenFormation
 
 __all__ = ["GreedyPursuit", "RandomController", "ScreenFormation", "available_names", "register_name", "register_resolver",
            "resolve_controller"]
@@ -28,9 +38,18 @@ __all__ = ["GreedyPursuit", "RandomController", "ScreenFormation", "available_na
 # the old module path, for one release (a DeprecationWarning on import)
 _compat.alias({"agents.apg": ("agents.feedback",)})
 
-register_name("greedy", lambda scenario: GreedyPursuit())
-register_name("screen", lambda scenario: ScreenFormation())
-register_name("random", lambda scenario: RandomController())  # uniform random accelerations (a baseline)
+def _heuristic(name: str):
+    def build(scenario):
+        from . import heuristics
+
+        return getattr(heuristics, name)()
+
+    return build
+
+
+register_name("greedy", _heuristic("GreedyPursuit"))
+register_name("screen", _heuristic("ScreenFormation"))
+register_name("random", _heuristic("RandomController"))  # uniform random accelerations (a baseline)
 
 
 @register_resolver

@@ -32,9 +32,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from swarm_env import Scenario
-
-from .base import StationaryController
+from swarm_env.sim.scenario import Scenario
 
 __all__ = ["available_names", "register_name", "register_resolver", "resolve_controller", "split_options"]
 
@@ -144,7 +142,13 @@ def _closed_loop_plan(spec: str, scenario: Scenario | None) -> Any:
     return ctrl
 
 
-register_name("stationary", lambda scenario: StationaryController())
+def _stationary(scenario: Scenario | None) -> Any:
+    from .base import StationaryController
+
+    return StationaryController()
+
+
+register_name("stationary", _stationary)
 register_resolver(_by_name)
 register_resolver(_closed_loop_plan)
 register_resolver(_trajectory_file)

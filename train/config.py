@@ -189,11 +189,13 @@ class TrainConfig(PolicySpec):
             return self
         if self.dagger is not None:
             raise ValueError(f"dagger: is the section of algo dagger, not of algo {self.algo}; remove it or set algo: dagger")
-        cls = algo_class(self.algo)
         managed = sorted(set(self.algo_kwargs) & _MANAGED)
         if managed:
             raise ValueError(f"algo_kwargs: {managed} are set by the trainer (use the config's own fields)")
-        allowed = set(inspect.signature(cls.__init__).parameters) - _MANAGED - {"self"}
+        if set(self.algo_kwargs) <= SB3_HYPERPARAMETERS[self.algo]:  # known without importing SB3 (and torch)
+            return self
+        cls = algo_class(self.algo)
+        allowed = sb3_hyperparameters(cls)
         unknown = sorted(set(self.algo_kwargs) - allowed)
         if unknown:
             raise ValueError(
@@ -219,6 +221,28 @@ class TrainConfig(PolicySpec):
 
 # trainer-owned arguments of the SB3 constructors
 _MANAGED = {"policy", "env", "seed", "verbose", "tensorboard_log", "policy_kwargs", "device", "_init_setup_model"}
+#: the hyperparameters of SB3 2.x's PPO / SAC / TD3 a config may set (their constructors' parameters less
+#: :data:`_MANAGED`): a config that sets only these is checked without importing SB3 (torch); any other key
+#: is looked up in the installed SB3's signature. tests/train/test_first_minutes.py checks they agree.
+SB3_HYPERPARAMETERS: dict[str, frozenset[str]] = {
+    "ppo": frozenset({"batch_size", "clip_range", "clip_range_vf", "ent_coef", "gae_lambda", "gamma", "learning_rate",
+                      "max_grad_norm", "n_epochs", "n_steps", "normalize_advantage", "rollout_buffer_class",
+                      "rollout_buffer_kwargs", "sde_sample_freq", "stats_window_size", "target_kl", "use_sde",
+                      "vf_coef"}),
+    "sac": frozenset({"action_noise", "batch_size", "buffer_size", "ent_coef", "gamma", "gradient_steps",
+                      "learning_rate", "learning_starts", "n_steps", "optimize_memory_usage", "replay_buffer_class",
+                      "replay_buffer_kwargs", "sde_sample_freq", "stats_window_size", "target_entropy",
+                      "target_update_interval", "tau", "train_freq", "use_sde", "use_sde_at_warmup"}),
+    "td3": frozenset({"action_noise", "batch_size", "buffer_size", "gamma", "gradient_steps", "learning_rate",
+                      "learning_starts", "n_steps", "optimize_memory_usage", "policy_delay", "replay_buffer_class",
+                      "replay_buffer_kwargs", "stats_window_size", "target_noise_clip", "target_policy_noise", "tau",
+                      "train_freq"}),
+}
+
+
+def sb3_hyperparameters(cls: Any) -> set[str]:
+    """The hyperparameters the installed SB3 class ``cls`` takes (its constructor's parameters less the managed)."""
+    return set(inspect.signature(cls.__init__).parameters) - _MANAGED - {"self"}
 
 
 

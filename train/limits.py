@@ -112,11 +112,13 @@ def check_count(label: str, value: int, hi: int, lo: int | None = None, unit: st
         raise SizeError(f"{label}: at most {_fmt_int(hi)}{unit}")
 
 
-def check_memory(label: str, value: int, per_item: float, what: str, fixed: float = 0.0, unit: str = "") -> None:
+def check_memory(label: str, value: int, per_item: float, what: str, fixed: float = 0.0, unit: str = "",
+                 fix: str = "make the scenario smaller (fewer agents, a shorter t_final)") -> None:
     """Refuse ``value`` items of ``per_item`` bytes each (plus ``fixed``) when that exceeds this machine's memory.
 
     ``label``: the argument as given (``--runs 1000000000000``, ``--set n_envs=1e8``); ``what``: what the
-    memory is for ("the batch"); ``unit``: after the bound (" layouts").
+    memory is for ("the batch"); ``unit``: after the bound (" layouts"); ``fix``: what to do when not
+    even one item fits.
     """
     mem = machine_memory()
     need = fixed + value * per_item
@@ -125,7 +127,7 @@ def check_memory(label: str, value: int, per_item: float, what: str, fixed: floa
     bound = int((mem - fixed) // per_item) if per_item > 0 and mem > fixed else 0
     head = f"{label}: would need ~{fmt_bytes(need)} for {what} (this machine has {fmt_bytes(mem)})"
     if bound < 1:
-        raise SizeError(f"{head}; not even one fits: make the scenario smaller (fewer agents, a shorter t_final)")
+        raise SizeError(f"{head}; not even one fits: {fix}")
     raise SizeError(f"{head}; at most {_fmt_int(_round_down(bound))}{unit}")
 
 
@@ -209,7 +211,8 @@ def check_train_config(cfg: Any, sc: Any, overrides: list[str] | None = None) ->
     arch = list(cfg.policy.net_arch)
     widths = sum(arch) or 1
     net = network_bytes(o_dim, arch, a_dim, copies=5 if cfg.algo in ("sac", "td3") else 2)
-    check_memory(label("policy.net_arch", arch), 1, net, "the networks' weights, gradients and Adam moments")
+    check_memory(label("policy.net_arch", arch), 1, net, "the networks' weights, gradients and Adam moments",
+                 fix="choose fewer or narrower layers")
     check_memory(label("eval.episodes", cfg.eval.episodes), cfg.eval.episodes, rollout_bytes(sc),
                  "the evaluation batch", fixed=net)
     kw = cfg.algo_kwargs

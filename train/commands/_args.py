@@ -155,10 +155,23 @@ def check_writable_file(path: Any, option: str = "--out") -> None:
         probe = probe.parent
     if not probe.is_dir():
         raise ValueError(f"{option} {path}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ValueError(f"{option} {path}: cannot write into {probe} (permission denied); choose another {option}")
+    if not os.access(probe, os.W_OK | os.X_OK) or not _can_create_in(probe):
+        raise ValueError(f"{option} {path}: cannot write into {probe} (permission denied or a read-only file "
+                         f"system); choose another {option}")
     if p.exists() and not os.access(p, os.W_OK):
         raise ValueError(f"{option} {path}: the file exists and cannot be overwritten (permission denied)")
+
+
+def _can_create_in(folder: Any) -> bool:
+    """Whether a file can be created in ``folder`` (tried: os.access says yes to root on /proc or on a read-only
+    mount); the probe is removed at once."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".swarm-probe-"):
+            return True
+    except OSError:
+        return False
 
 
 def stderr_line(text: str) -> None:

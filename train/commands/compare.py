@@ -10,9 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from agents.policy import SB3_ZIP_NOTE
-
-from ._args import add_no_progress, add_set, add_threads
+from ._args import SB3_ZIP_NOTE, add_no_progress, add_set, add_threads
 
 NAME = "compare"
 HELP = "Compare heuristics, Bernstein optimisations and learned policies under the same P0 Monte Carlo."

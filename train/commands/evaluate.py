@@ -15,10 +15,9 @@ import argparse
 import contextlib
 from pathlib import Path
 
-from agents.policy import SB3_ZIP_NOTE
-from swarm_env import load_scenario
-
-from ._args import add_no_progress, add_set, add_threads, load_scenario_set, positive_int
+from ..limits import SEED_MAX
+from ._args import (MODES, SB3_ZIP_NOTE, add_no_progress, add_set, add_threads, int_range, load_scenario_set,
+                    positive_int, seed)
 from ._progress import Counted, options, step_bar
 from .simulate import CONTROLLER_HELP
 
@@ -29,14 +28,15 @@ HELP = "evaluate a controller (stationary, trajectory file, ...) by P0 Monte Car
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", required=True, help=f"{CONTROLLER_HELP} ({SB3_ZIP_NOTE})")
     p.add_argument("--scenario", default=None, help="scenario name or YAML path (default: the trajectory's)")
-    p.add_argument("--mode", default="P0", choices=["P0", "P1", "P2", "P3"], help="model mode")
+    p.add_argument("--mode", default="P0", choices=list(MODES), help="model mode")
     p.add_argument("--runs", type=positive_int, default=200, help="realisations (one batch)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the P0 draws")
-    p.add_argument("--layout-seed", type=int, default=None,
+    p.add_argument("--seed", type=seed, default=0, help="seed of the P0 draws")
+    p.add_argument("--layout-seed", type=int_range(-1, SEED_MAX, "layout_seed"), default=None,
                    help="shared initial layout (default: the trajectory's, else 0); -1: one layout per run")
-    p.add_argument("--heldout-layouts", type=int, default=0, metavar="L",
+    p.add_argument("--heldout-layouts", type=int_range(0, None, "heldout_layouts"), default=0, metavar="L",
                    help="evaluate on L held-out attacker layouts (never used to fit anything) against the defenders "
-                        "of --layout-seed, --runs draws each (default 0: the one layout)")
+                        "of --layout-seed, --runs draws each (default 0: the one layout); at most what this machine's "
+                        "memory holds (the error says how many)")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="simulator precision (default float32)")
     add_set(p, dest="set")
     p.add_argument("--out", default=None, help="folder for evaluation.json and figures (default: print only)")
@@ -45,9 +45,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.scenario is not None and args.set:  # a size too large for the memory: said before torch is imported
+        check_sizes(load_scenario_set(args.scenario, args.set, mode=args.mode)[0], args)
+    elif args.scenario is not None and _is_name_or_file(args.scenario):
+        from swarm_env.sim.scenario import load_scenario as _load
+
+        check_sizes(_load(args.scenario, mode=args.mode), args)
+
     import torch
 
     from agents.registry import resolve_controller
+    from swarm_env import load_scenario
     from train.evaluation import evaluate_controller
     from train.runs import incomplete, make_run_dir
 
@@ -63,8 +71,8 @@ def run(args: argparse.Namespace) -> int:
         sc = load_scenario(scenario, **dict(meta.get("config", {}).get("overrides") or {}), mode=args.mode)
     layout = args.layout_seed if args.layout_seed is not None else int(meta.get("layout_seed", 0))
     layout = None if layout < 0 else layout
-    if args.heldout_layouts < 0:
-        raise ValueError(f"--heldout-layouts must be >= 0, got {args.heldout_layouts}")
+    dtype = getattr(torch, args.dtype)
+    check_sizes(sc, args, layout)
     heldout = None
     if args.heldout_layouts:
         from swarm_env.sim.rng import heldout_layout_seeds
@@ -75,10 +83,30 @@ def run(args: argparse.Namespace) -> int:
     with incomplete(out) if out is not None else contextlib.nullcontext():
         with step_bar(sc.n_steps, f"evaluate {sc.name} {args.mode}", not args.no_progress) as bar:
             res = evaluate_controller(Counted(ctrl, bar), sc, args.mode, args.runs, args.seed, layout,
-                                      record_positions=out is not None, dtype=getattr(torch, args.dtype),
+                                      record_positions=out is not None, dtype=dtype,
                                       attacker_layouts=heldout)
         _report(res, sc, args, out)
     return 0
+
+
+def _is_name_or_file(spec: str) -> bool:
+    from pathlib import Path
+
+    return not spec.endswith((".yaml", ".yml")) or Path(spec).is_file()
+
+
+def check_sizes(sc, args: argparse.Namespace, layout: int | None = 0) -> None:
+    """``--runs`` and ``--heldout-layouts`` against this machine's memory (:mod:`train.limits`), before the
+    held-out seeds or the batch are allocated: a one-line error with the estimate and the bound."""
+    from ..limits import check_memory, rollout_bytes
+
+    per_item = rollout_bytes(sc, 8 if args.dtype == "float64" else 4, record_positions=args.out is not None)
+    per_layout = args.runs if args.mode == "P0" else 1
+    if args.heldout_layouts:
+        check_memory(f"--heldout-layouts {args.heldout_layouts}", args.heldout_layouts, per_layout * per_item,
+                     f"the batch ({per_layout} engagement(s) per layout)", unit=" layouts")
+    else:
+        check_memory(f"--runs {args.runs}", per_layout if layout is not None else args.runs, per_item, "the batch")
 
 
 def _report(res, sc, args, out) -> None:

@@ -15,11 +15,9 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from agents.optimizer import OBJECTIVES
-
-from ._args import add_no_progress, add_set, add_threads, load_scenario_set, parse_set
+from ..limits import FIXED
+from ._args import (OBJECTIVES, add_no_progress, add_set, add_threads, int_range, iterations, load_scenario_set,
+                    parse_set, positive_float, seed)
 
 NAME = "optimize"
 HELP = "optimise open-loop Bernstein defender trajectories (P1/P2/P3, autograd through the simulator)"
@@ -31,11 +29,12 @@ parse_overrides = parse_set  # ``--set`` items -> scenario field overrides (kept
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper_100v25", help="scenario name or YAML path")
     p.add_argument("--mode", default="P2", choices=["P1", "P2", "P3"], help="model optimised")
-    p.add_argument("--order", type=int, default=15, help="Bernstein order n")
+    p.add_argument("--order", type=int_range(1, FIXED["order"], "order"), default=15,
+                   help=f"Bernstein order n (1 to {FIXED['order']}; the paper's is 15)")
     p.add_argument("--out", required=True, help="run folder (holds checkpoint.pt: --resume continues from it)")
-    p.add_argument("--layout-seed", type=int, default=0, help="seed of the one initial layout optimised for")
-    p.add_argument("--iters", type=int, default=100, help="Adam iterations from the heuristic start")
-    p.add_argument("--stationary-iters", type=int, default=10, help="Adam iterations from the stationary start")
+    p.add_argument("--layout-seed", type=seed, default=0, help="seed of the one initial layout optimised for")
+    p.add_argument("--iters", type=iterations, default=100, help="Adam iterations from the heuristic start")
+    p.add_argument("--stationary-iters", type=iterations, default=10, help="Adam iterations from the stationary start")
     p.add_argument("--starts", default="heuristic,stationary", help="comma-separated starts, in order")
     p.add_argument("--lr", type=float, default=0.3, help="initial step (position units)")
     p.add_argument("--lr-final", type=float, default=0.03, help="final step (cosine decay)")
@@ -50,8 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="K > 1: one robust plan for the mean objective over K attacker layouts (the layout seed's "
                         "and K - 1 sampled training layouts; default 1)")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="precision (default float32)")
-    p.add_argument("--time-limit", type=float, default=None, help="seconds; stop iterating after this")
-    p.add_argument("--checkpoint-every", type=int, default=5, help="iterations between checkpoints")
+    p.add_argument("--time-limit", type=positive_float, default=None, help="seconds; stop iterating after this")
+    p.add_argument("--checkpoint-every", type=int_range(1, FIXED["iters"], "checkpoint_every"), default=5, help="iterations between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     add_set(p, dest="set")
     add_threads(p)
@@ -61,6 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def write_figures(res, out: Path, title: str = "") -> dict[str, str]:
     """trajectories.png, survival.png and objective.png of an :class:`OptimizeResult`."""
     import matplotlib.pyplot as plt
+    import torch
 
     from swarm_env.sim.stats import survival_curves
     from swarm_env.viz.plots import hvu_loss_text, plot_survival, plot_trajectory_panels
@@ -118,6 +118,8 @@ def results_dict(res) -> dict[str, Any]:
 
 def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
     """Shared by ``optimize`` and ``reproduce``: run, write the folder, return the result."""
+    import torch
+
     from agents.optimizer import OptimizeConfig, optimize_trajectories
     from train.runs import make_run_dir, write_json
 

@@ -15,16 +15,13 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from agents import RandomController
-from agents import resolve_controller as agents_resolve
-
-from ._args import add_no_progress, add_threads
+from ..limits import FIXED
+from ._args import MODES, add_no_progress, add_threads, check_writable_file, int_range, positive_float, seed
 from ._progress import step_bar
 from .simulate import CONTROLLER_HELP
 
@@ -32,11 +29,16 @@ NAME = "render"
 HELP = ("Write an animation (.gif, or .mp4 when an mp4 writer is installed) or an interactive 3-D HTML replay of one "
         "engagement under a controller.")
 FORMATS = ("gif", "mp4", "html")
+#: where an animation goes without --out (every default output is under runs/)
+DEFAULT_OUT = "runs/render/episode.{fmt}"
 
 
 def resolve_controller(name: str, seed: int = 0, scenario: Any = None) -> Any:
     """A controller from a spec (:func:`agents.resolve_controller`: names, trajectory files, run
     folders); ``random`` draws from ``seed``."""
+    from agents import RandomController
+    from agents import resolve_controller as agents_resolve
+
     ctrl = agents_resolve(name, scenario)
     if isinstance(ctrl, RandomController):
         ctrl.seed = seed
@@ -45,19 +47,23 @@ def resolve_controller(name: str, seed: int = 0, scenario: Any = None) -> Any:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="small_20v5", help="scenario name or YAML path (default small_20v5)")
-    parser.add_argument("--mode", default=None, choices=["P0", "P1", "P2", "P3"], help="mode (default the scenario's)")
+    parser.add_argument("--mode", default=None, choices=list(MODES), help="mode (default the scenario's)")
     parser.add_argument("--controller", default="stationary", help=CONTROLLER_HELP)
-    parser.add_argument("--seed", type=int, default=0, help="engagement seed (layout and P0 draws)")
+    parser.add_argument("--seed", type=seed, default=0, help="engagement seed (layout and P0 draws)")
     parser.add_argument("--out", default=None, help="output file: .gif, .mp4 (with imageio-ffmpeg / av) or .html "
-                        "(default episode.<format>)")
+                        f"(default {DEFAULT_OUT.format(fmt='<format>')})")
     parser.add_argument("--format", default=None, choices=FORMATS, help="output format (default: from the --out suffix, else gif)")
-    parser.add_argument("--fps", type=float, default=10.0, help="frames per second of the animation")
-    parser.add_argument("--frame-every", type=int, default=10, help="physics steps between frames (default 10 = 0.5 s)")
-    parser.add_argument("--max-frames", type=int, default=150, help="html: at most this many frames (default 150)")
-    parser.add_argument("--trail", type=int, default=6, help="html: trails reach back this many frames (default 6)")
-    parser.add_argument("--t-final", type=float, default=None, help="override the scenario's t_final")
-    parser.add_argument("--size", type=int, nargs=2, default=[360, 680], metavar=("H", "W"),
-                        help="gif / mp4: frame size in pixels")
+    parser.add_argument("--fps", type=positive_float, default=10.0,
+                        help=f"frames per second of the animation (at most {FIXED['fps']})")
+    parser.add_argument("--frame-every", type=int_range(1, FIXED["iters"], "frame_every"), default=10,
+                        help="physics steps between frames (default 10 = 0.5 s)")
+    parser.add_argument("--max-frames", type=int_range(2, FIXED["max_frames"], "max_frames"), default=150,
+                        help=f"html: at most this many frames, 2 to {FIXED['max_frames']:,} (default 150)")
+    parser.add_argument("--trail", type=int_range(0, FIXED["max_frames"], "trail"), default=6,
+                        help="html: trails reach back this many frames (default 6)")
+    parser.add_argument("--t-final", type=positive_float, default=None, help="override the scenario's t_final")
+    parser.add_argument("--size", type=int_range(1, FIXED["frame_side"], "pixels"), nargs=2, default=[360, 680],
+                        metavar=("H", "W"), help=f"gif / mp4: frame size in pixels, each at most {FIXED['frame_side']:,}")
     add_threads(parser)
     add_no_progress(parser)
 
@@ -82,7 +88,7 @@ def output_format(args: argparse.Namespace) -> tuple[str, Path]:
     elif out is not None and suffix != fmt:
         raise ValueError(f"--format {fmt} does not match --out {args.out!r}: name the file .{fmt}")
     if out is None:
-        out = Path(f"episode.{fmt}")
+        out = Path(DEFAULT_OUT.format(fmt=fmt))
     if fmt == "mp4":
         from swarm_env.viz.render import mp4_available
 
@@ -93,23 +99,40 @@ def output_format(args: argparse.Namespace) -> tuple[str, Path]:
     return fmt, out
 
 
-def run(args: argparse.Namespace) -> int:
-    from swarm_env import Simulator, load_scenario
+def check_sizes(sc: Any, fmt: str, args: argparse.Namespace) -> None:
+    """The frames of an animation (or the recorded positions of a replay) against this machine's memory,
+    and ``--fps`` against its bound: one line, before anything is simulated."""
+    from ..limits import check_count, check_memory, rollout_bytes
 
-    if args.frame_every < 1:
-        raise ValueError(f"--frame-every must be >= 1, got {args.frame_every}")
-    if args.max_frames < 2:
-        raise ValueError(f"--max-frames must be >= 2, got {args.max_frames}")
-    if args.trail < 0:
-        raise ValueError(f"--trail must be >= 0, got {args.trail}")
+    check_count(f"--fps {args.fps:g}", int(math.ceil(args.fps)), FIXED["fps"])
+    if fmt == "html":
+        check_memory(f"--scenario {args.scenario}", 1, rollout_bytes(sc, record_positions=True), "the recorded engagement")
+        return
+    h, w = args.size
+    frames = sc.n_steps // args.frame_every + 2
+    # each frame is held as an RGB array and, while it is drawn, as an RGBA image
+    check_memory(f"--size {h} {w}", frames, 7.0 * h * w, f"{frames} frames of {h} x {w} pixels",
+                 fixed=rollout_bytes(sc))
+
+
+def run(args: argparse.Namespace) -> int:
+    from swarm_env.sim.scenario import load_scenario
+
     fmt, out = output_format(args)
-    torch.set_num_threads(args.threads)
+    check_writable_file(out, "--out")
     overrides: dict[str, Any] = {}
     if args.mode is not None:
         overrides["mode"] = args.mode
     if args.t_final is not None:
         overrides["t_final"] = args.t_final
     sc = load_scenario(args.scenario, **overrides)
+    check_sizes(sc, fmt, args)
+
+    import torch
+
+    from swarm_env import Simulator
+
+    torch.set_num_threads(args.threads)
     controller = resolve_controller(args.controller, seed=args.seed, scenario=sc)
     sim = Simulator(sc, batch_size=1, seed=[args.seed])
     state = sim.reset()
@@ -136,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
 def _write_frames(sim: Any, state: Any, controller: Any, sc: Any, args: argparse.Namespace, out: Path,
                   title: str) -> tuple[Path, int]:
     """Step the engagement, drawing a frame every ``--frame-every`` steps; write the animation."""
+    import torch
+
     from swarm_env.viz.render import Renderer, write_animation
 
     renderer = Renderer(sc, size=tuple(args.size))
@@ -156,6 +181,8 @@ def _write_frames(sim: Any, state: Any, controller: Any, sc: Any, args: argparse
 def _frame_state(state: Any) -> Any:
     """A copy of engagement 0's state as a frame needs it (the simulator reuses its tensors)."""
     import dataclasses
+
+    import torch
 
     return dataclasses.replace(state, **{f.name: v[:1].clone() for f in dataclasses.fields(state)
                                          if isinstance(v := getattr(state, f.name), torch.Tensor) and v.ndim >= 1})

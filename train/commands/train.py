@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..config import TrainConfig, load_train_config
     from ..runs import run_name
-    from ..trainers import train
+    from ..trainers import check_sizes, train
 
     if args.resume:
         if args.config:
@@ -56,9 +56,10 @@ def run(args: argparse.Namespace) -> int:
     assert isinstance(cfg, TrainConfig)
     if args.threads is not None:
         cfg = cfg.model_copy(update={"torch_threads": args.threads})
+    check_sizes(cfg, args.overrides)  # before anything is written or imported
     print(f"run folder: {out}", flush=True)
     args.on_interrupt = f"resume with: swarm train --resume {out}"
-    res = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress)
+    res = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress, overrides=args.overrides)
     ev = res["final_eval"]
     h = ev["hvu_survival"]
     print(f"\n{cfg.name}: {res['timesteps']} timesteps; final {ev['mode']} evaluation over {ev['runs']} runs: "

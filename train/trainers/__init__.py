@@ -13,12 +13,26 @@ from typing import Any
 from ..config import TrainConfig
 from ..runs import lock_run_dir
 
-__all__ = ["train"]
+__all__ = ["check_sizes", "train"]
+
+
+def check_sizes(cfg: TrainConfig, overrides: list[str] | None = None) -> None:
+    """Every size of ``cfg`` against its bound (:func:`train.limits.check_train_config`), without importing
+    torch: a one-line :class:`~train.limits.SizeError` naming the ``--set`` that gave a refused size."""
+    from swarm_env.sim.scenario import load_scenario
+
+    from ..limits import check_train_config
+
+    check_train_config(cfg, load_scenario(cfg.scenario, **cfg.scenario_overrides), overrides)
 
 
 def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list[str] | None = None,
-          progress: bool = True) -> dict[str, Any]:
+          progress: bool = True, overrides: list[str] | None = None) -> dict[str, Any]:
     """Train per ``cfg`` into the run folder ``out`` (or continue it with ``resume=True``).
+
+    Every size of ``cfg`` is checked against its bound first (:func:`train.limits.check_train_config`:
+    the networks, the environments' batch, the buffers, the evaluation batch), before an environment
+    is built; ``overrides``: the ``--set`` items that gave ``cfg``, named by a refused size.
 
     The folder is locked for the whole call: a second training on it fails at once (ValueError).
     Returns the run summary (also written to ``RUN/results.json``); resuming a finished run returns
@@ -27,6 +41,7 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list
     run = Path(out)
     if resume and not (run / "config.yaml").exists():
         raise FileNotFoundError(f"--resume {run}: not a training run folder (no config.yaml)")
+    check_sizes(cfg, overrides)
     with lock_run_dir(run, "training run", ".train.lock"):
         if cfg.algo == "apg":  # the project's own trainers, same run folder
             from .apg import train_apg
