@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "is still ~12 from the defenders (no pair within either damage kernel's range); at 650 "
                          "it is among them (a third of the attacker-defender pairs within range)")
     ap.add_argument("--compiled", action="store_true", help="also time the torch.compile'd all-pairs kernel (P2)")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own, all cores)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as every swarm command)")
     ap.add_argument("--out", default="benchmarks/results/bench_sim.json")
     args = ap.parse_args(argv)
     if args.threads:

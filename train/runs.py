@@ -82,6 +82,23 @@ def clean_stale_tmp(folder: str | os.PathLike[str]) -> list[Path]:
     return stale
 
 
+def refuse_symlinked_folders(out: str | os.PathLike[str]) -> None:
+    """Refuse a run folder in which a folder the run writes into (``checkpoints/``, ``tb/``, ``jobs/...``) is a
+    symbolic link: the writes, and the checkpoint rotation's deletions, would happen in its target, outside the
+    run folder. (Files that are links are replaced, never followed: :func:`swarm_env.files.atomic_write_bytes`.)
+    The run folder itself may be a link (a ``runs/`` on another disk)."""
+    out = Path(out)
+    if not out.is_dir():
+        return
+    for root, dirs, _files in os.walk(out, followlinks=False):
+        for d in dirs:
+            p = Path(root) / d
+            if p.is_symlink():
+                raise ValueError(f"{p}: a symbolic link to {os.readlink(p)}; a run folder's subfolders must be real "
+                                 f"folders (its files would be written, and old checkpoints deleted, in the link's "
+                                 f"target): remove the link, or copy its target in its place")
+
+
 @contextlib.contextmanager
 def lock_run_dir(out: str | os.PathLike[str], what: str, lock_name: str = ".lock"):
     """Hold an exclusive lock on the run folder ``out`` (created if missing) for the block.
@@ -94,6 +111,7 @@ def lock_run_dir(out: str | os.PathLike[str], what: str, lock_name: str = ".lock
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    refuse_symlinked_folders(out)
     fh = open(out / lock_name, "w")
     try:
         try:
@@ -154,6 +172,7 @@ def make_run_dir(out: str | os.PathLike[str], config: dict[str, Any], argv: list
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    refuse_symlinked_folders(out)
     argv = argv if argv is not None else (_ARGV.get() or sys.argv)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(config, sort_keys=False))
     atomic_write_text(out / "command.txt", shlex.join(["swarm", *argv[1:]] if argv and argv[0].endswith("swarm") else argv) + "\n")
@@ -199,6 +218,7 @@ def _checkpoint_files(folder: Path) -> dict[int, list[Path]]:
 
 def latest_checkpoint(run: Path) -> dict[str, Any] | None:
     """The newest complete checkpoint of a run (from ``checkpoint.json``), or None."""
+    refuse_symlinked_folders(run)
     meta = Path(run) / "checkpoints" / "checkpoint.json"
     if not meta.exists():
         return None
@@ -234,6 +254,7 @@ class Checkpoints:
 
     def __init__(self, run: Path, keep: int, saved_at: int | None = None) -> None:
         self.dir = run / "checkpoints"
+        refuse_symlinked_folders(run)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.keep = keep
         self.saved_at = saved_at  # the newest complete checkpoint

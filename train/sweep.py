@@ -95,6 +95,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from swarm_env import Scenario, ScenarioError, load_scenario
 
 from .config import ConfigError, format_validation_error, read_config
+from .limits import FIXED, SizeError, max_threads
 from .runs import lock_run_dir, make_run_dir
 
 __all__ = [
@@ -190,16 +191,17 @@ class SummarySection(_Strict):
 
 
 class ExecutionSection(_Strict):
-    workers: int | None = Field(None, ge=1)  # default: os.cpu_count() (local), the cluster's CPUs (ray)
-    max_retries: int = Field(2, ge=0)  # re-runs of a job whose worker died
-    threads_per_job: int = Field(1, ge=1)  # torch intra-op threads in each job
+    # default: os.cpu_count() (local), the cluster's CPUs (ray); at most 4 x this machine's cores
+    workers: int | None = Field(None, ge=1, le=max_threads())
+    max_retries: int = Field(2, ge=0, le=FIXED["retries"])  # re-runs of a job whose worker died
+    threads_per_job: int = Field(1, ge=1, le=max_threads())  # torch intra-op threads in each job
     retry_errors: bool = True  # re-run jobs recorded as errors when the sweep is run again
 
 
 class SweepConfig(_Strict):
     name: str = "sweep"
     seed: int = Field(0, ge=0)
-    replicates: int = Field(1, ge=1)
+    replicates: int = Field(1, ge=1)  # bounded by the jobs' count (FIXED["jobs"])
     seeding: Literal["per_job", "paired"] = "per_job"
     base: JobSpec = JobSpec()
     variants: list[dict[str, Any]] = []
@@ -218,8 +220,21 @@ class SweepConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> SweepConfig:
+        n = self.job_count()  # before the grid's product is formed
+        if n > FIXED["jobs"]:
+            raise SizeError(f"sweep {self.name}: {n:,} jobs ({max(1, len(self.variants))} variant(s) x {self.point_count():,} point(s) x "
+                             f"{self.replicates:,} replicate(s)): at most {FIXED['jobs']:,}; give fewer variants, grid values, "
+                            "points or replicates")
         _validate_params(self)
         return self
+
+    def point_count(self) -> int:
+        """How many parameter points (the grid's product plus the explicit points), without forming them."""
+        return max(1, (math.prod(len(v) for v in self.grid.values()) if self.grid else 0) + len(self.points))
+
+    def job_count(self) -> int:
+        """variants x points x replicates (an upper bound: duplicate points run once)."""
+        return max(1, len(self.variants)) * self.point_count() * self.replicates
 
     def job_specs(self) -> list[JobSpec]:
         """The base, or each variant merged onto it (validated)."""
@@ -373,6 +388,9 @@ def load_sweep_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: 
     try:
         return SweepConfig(**data)
     except ValidationError as exc:
+        sizes = [e["ctx"]["error"] for e in exc.errors() if isinstance((e.get("ctx") or {}).get("error"), SizeError)]
+        if sizes:  # a size above its bound: one line, as every other size (train.limits)
+            raise sizes[0] from None
         raise ConfigError(format_validation_error(exc, "sweep", source, SweepConfig, overrides)) from None
 
 
@@ -907,8 +925,13 @@ def _check_same_definition(cfg: SweepConfig, out: Path) -> None:
 
 def run_sweep(cfg: SweepConfig, out: str | Path, backend: Literal["local", "ray"] = "local", address: str | None = None,
               workers: int | None = None, max_retries: int | None = None, summary: bool = True,
-              log: Callable[[str], None] = print, argv: list[str] | None = None) -> dict[str, Any]:
+              log: Callable[[str], None] = print, argv: list[str] | None = None,
+              progress: bool = False) -> dict[str, Any]:
     """Run the sweep's missing jobs on ``backend`` into ``out`` (resuming whatever is there).
+
+    ``progress``: a bar over the jobs (the line of each finished job is printed above it); without it,
+    only the line of each finished job. Every finished job's row is in ``results.csv`` at once, so an
+    interrupted sweep (Ctrl-C) loses only the jobs that were running: the same call runs the rest.
 
     Returns ``{"total", "skipped", "ran", "ok", "errors", "wall_s", "backend"}``.
     """
@@ -933,6 +956,10 @@ def run_sweep(cfg: SweepConfig, out: str | Path, backend: Literal["local", "ray"
             log(f"sweep {cfg.name}: {len(jobs)} jobs, {skipped} already finished, running {len(todo)} on {backend}")
             counts = {"ok": 0, "error": 0}
             t0 = time.perf_counter()
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(todo), desc=f"sweep {cfg.name}", unit="job", disable=not (progress and todo))
+            say = bar.write if (progress and todo and log is print) else log
 
             def on_row(row: dict[str, Any]) -> None:
                 row["backend"] = backend
@@ -941,16 +968,19 @@ def run_sweep(cfg: SweepConfig, out: str | Path, backend: Literal["local", "ray"
                 n = counts["ok"] + counts["error"]
                 h = row.get("hvu_survival")
                 what = f"HVU survival {h:.3f}" if isinstance(h, float) else f"error: {str(row.get('error'))[:160]}"
-                log(f"  [{n}/{len(todo)}] {row['label']} {_fmt_point({k: row.get(k) for k in cfg.parameter_names()})} "
+                say(f"  [{n}/{len(todo)}] {row['label']} {_fmt_point({k: row.get(k) for k in cfg.parameter_names()})} "
                     f"rep {row['replicate']}: {what}")
+                bar.update(1)
 
             if todo:
                 if backend == "local":
-                    run_local(todo, on_row, workers=workers, max_retries=retries, log=log)
+                    run_local(todo, on_row, workers=workers, max_retries=retries, log=say)
                 else:
-                    run_ray(todo, on_row, address=address, workers=workers, max_retries=retries, log=log)
+                    run_ray(todo, on_row, address=address, workers=workers, max_retries=retries, log=say)
         finally:
             table.close()
+            with contextlib.suppress(NameError):
+                bar.close()
         wall = time.perf_counter() - t0
         log(f"sweep {cfg.name}: ran {len(todo)} jobs in {wall:.1f} s ({counts['ok']} ok, {counts['error']} errors)")
         result = {"total": len(jobs), "skipped": skipped, "ran": len(todo), "ok": counts["ok"], "errors": counts["error"],

@@ -45,20 +45,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..limits import check_memory, rollout_bytes
+
+    scenario, _ = load_scenario_set(args.scenario, args.overrides)
+    modes = list(MODES) if args.mode == "all" else [args.mode]
+    check_memory(f"--runs {args.runs}", args.runs if "P0" in modes else 1,  # before torch is imported
+                 rollout_bytes(scenario, 8 if args.dtype == "float64" else 4), "the batch")
+
     import torch
 
     from agents import resolve_controller
     from swarm_env.viz.plots import plot_survival
-    from train.evaluation import check_batch, evaluate_controller, summary
+    from train.evaluation import evaluate_controller, summary
 
     from ..runs import incomplete, make_run_dir, write_curves_csv, write_json
     from ._args import set_threads
 
     set_threads(args.threads)
-    scenario, _ = load_scenario_set(args.scenario, args.overrides)
     dtype = getattr(torch, args.dtype)
-    modes = list(MODES) if args.mode == "all" else [args.mode]
-    check_batch(scenario, args.runs if "P0" in modes else 1, f"--runs {args.runs}", dtype=dtype)
     out = make_run_dir(args.out, {"simulate": options(args), "scenario": scenario.to_dict()}, seed=args.seed)
     controller = resolve_controller(args.controller, scenario)
     results, curves = {}, {}

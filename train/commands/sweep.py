@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._args import add_set, positive_int
+from ..limits import FIXED
+from ._args import THREADS_HELP, add_no_progress, add_set, int_range, threads
 
 NAME = "sweep"
 HELP = "Parameter sweep (grid / list of points x seeds) on a local process pool or a Ray cluster."
@@ -23,13 +24,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: a process pool on this machine (default); ray: Ray core tasks")
     p.add_argument("--address", help="Ray cluster address (e.g. auto or ray://HOST:10001); default: a local Ray")
-    p.add_argument("--workers", type=positive_int,
-                   help="processes (local) / CPUs of the local Ray (default: os.cpu_count(); each job runs one torch thread)")
-    p.add_argument("--threads", type=positive_int, default=None,
-                   help="torch threads of each job (default: the config's execution.threads_per_job, 1)")
-    p.add_argument("--max-retries", type=int, help="re-runs of a job whose worker died (default: the config's, 2)")
+    p.add_argument("--workers", type=threads,
+                   help="processes (local) / CPUs of the local Ray, 1 to 4 x the cores (default: the config's "
+                        "execution.workers, else os.cpu_count())")
+    p.add_argument("--threads", type=threads, default=None,
+                   help="torch threads of each job (default: the config's execution.threads_per_job, 1); "
+                        + THREADS_HELP.removeprefix("torch threads, "))
+    p.add_argument("--max-retries", type=int_range(0, FIXED["retries"], "retries"),
+                   help="re-runs of a job whose worker died (default: the config's, 2)")
     p.add_argument("--summary-only", action="store_true", help="only rewrite the summary from results.csv")
     p.add_argument("--out", help="output folder (default runs/sweep/NAME); finished jobs in it are skipped")
+    add_no_progress(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,8 +48,10 @@ def run(args: argparse.Namespace) -> int:
     if args.summary_only:
         write_summary(cfg, out)
     else:
+        args.on_interrupt = (f"every finished job is in {out / 'results.csv'}; run the same command again to run "
+                             "only the others")
         res = run_sweep(cfg, out, backend=args.backend, address=args.address, workers=args.workers,
-                        max_retries=args.max_retries)
+                        max_retries=args.max_retries, progress=not args.no_progress)
         print(f"{res['total']} jobs: {res['skipped']} skipped (finished before), {res['ok']} ok, "
               f"{res['errors']} errors, {res['wall_s']:.1f} s on {res['backend']}")
     print(f"wrote {out / 'results.csv'}, {out / 'summary.md'} and {out / 'summary.png'}")

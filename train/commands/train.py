@@ -12,7 +12,7 @@ from pathlib import Path
 
 import yaml
 
-from ._args import add_no_progress, add_set, positive_int
+from ._args import DEFAULT_THREADS, add_no_progress, add_set, threads
 
 NAME = "train"
 HELP = "Train defender policies with Stable-Baselines3 from a YAML config (resumable)."
@@ -25,8 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its newest checkpoint (its own config; "
                    "not with --config)")
     add_no_progress(p)
-    p.add_argument("--threads", type=positive_int, default=None,
-                   help="torch threads (default: the config's torch_threads, else torch's own choice)")
+    p.add_argument("--threads", type=threads, default=None,
+                   help="torch threads, 1 to 4 x the cores (default: the config's torch_threads, else 1 like every "
+                        "other command)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,8 +55,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_train_config(args.config, args.overrides)
         out = Path(args.out) if args.out else Path("runs") / run_name(cfg.scenario, cfg.name, cfg.seed)
     assert isinstance(cfg, TrainConfig)
-    if args.threads is not None:
-        cfg = cfg.model_copy(update={"torch_threads": args.threads})
+    if args.threads is not None or cfg.torch_threads is None:  # one default for every command's --threads
+        cfg = cfg.model_copy(update={"torch_threads": args.threads or DEFAULT_THREADS})
     check_sizes(cfg, args.overrides)  # before anything is written or imported
     print(f"run folder: {out}", flush=True)
     args.on_interrupt = f"resume with: swarm train --resume {out}"
