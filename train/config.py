@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -319,6 +320,15 @@ def config_dir() -> Path:
     return Path(env) if env else config_root()
 
 
+def config_path(spec: str | os.PathLike[str], subdir: str) -> Path:
+    """The file a config spec names: a path to a file, else ``configs/SUBDIR/NAME.yaml`` (a folder named like
+    the config, e.g. a run folder, never shadows it)."""
+    path = Path(spec)
+    if not path.is_file() and not path.suffix:
+        path = config_dir() / subdir / f"{spec}.yaml"
+    return path
+
+
 def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind: str,
                 overrides: list[str] | None = None, pattern: str = "*.yaml") -> tuple[dict[str, Any], str]:
     """The mapping of a config given by name (``configs/SUBDIR/NAME.yaml``), path or dict, with
@@ -326,9 +336,9 @@ def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind
     if isinstance(spec, dict):
         data, source = spec, "mapping"
     else:
-        path = Path(spec)
-        if not path.exists() and not path.suffix:
-            path = config_dir() / subdir / f"{spec}.yaml"
+        path = config_path(spec, subdir)
+        if path.is_dir():
+            raise ConfigError(f"{kind} config {str(spec)!r} is a folder, expected a YAML file or a config name")
         if not path.exists():
             known = sorted(p.stem for p in (config_dir() / subdir).glob(pattern))
             raise ConfigError(f"{kind} config {str(spec)!r} not found; give a path or one of {known}")
@@ -341,6 +351,41 @@ def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind
         data.setdefault("name", path.stem)
         source = str(path)
     return apply_overrides(data, overrides), source
+
+
+_PLAN_COMMAND = re.compile(r"#\s*The plan first:\s*(swarm optimize .*?--out\s+(\S+))\s*$", re.M)
+
+
+def plan_paths(cfg: TrainConfig) -> list[tuple[str, str]]:
+    """The plans (``swarm optimize`` run folders or trajectory files) a config reads: ``(field, path)`` from
+    ``policy.residual: plan:PATH`` and ``dagger.teacher: mpc:PATH`` / ``plan:PATH``."""
+    out = []
+    specs = [("policy.residual", cfg.policy.residual)]
+    if cfg.dagger is not None:
+        specs.append(("dagger.teacher", cfg.dagger.teacher))
+    for field, spec in specs:
+        kind, colon, rest = (spec or "").partition(":")
+        path = rest.partition("?")[0]
+        if colon and kind in ("plan", "mpc") and path:
+            out.append((field, path))
+    return out
+
+
+def check_plans(cfg: TrainConfig, source: str | os.PathLike[str] | None = None) -> None:
+    """Refuse a config whose plan is missing, naming the command that builds it (the shipped configs say
+    it in a ``# The plan first: swarm optimize ... --out PATH`` line; else the default optimisation of the
+    config's scenario). Relative plan paths are read from the current folder."""
+    commands: dict[str, str] = {}
+    if source is not None and Path(source).is_file():
+        commands = {m.group(2): m.group(1) for m in _PLAN_COMMAND.finditer(Path(source).read_text())}
+    for field, path in plan_paths(cfg):
+        p = Path(path)
+        if p.is_file() or (p / "trajectory.npz").is_file():
+            continue
+        build = commands.get(path) or f"swarm optimize --scenario {cfg.scenario} --mode P2 --out {path}"
+        where = "" if p.is_absolute() else f" (relative to the current folder, {Path.cwd()})"
+        raise ValueError(f"{field} reads the plan {path}, which does not exist{where}: build it first with "
+                         f"`{build}`")
 
 
 def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: list[str] | None = None) -> TrainConfig:

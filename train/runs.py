@@ -180,6 +180,50 @@ def make_run_dir(out: str | os.PathLike[str], config: dict[str, Any], argv: list
     return out
 
 
+class StopRequest:
+    """Ctrl-C as a request to stop at the next iteration boundary, with a checkpoint first.
+
+    Inside ``with StopRequest() as stop:`` the first SIGINT only sets ``stop.requested`` (and says so on
+    stderr); the loop checks it at its next boundary, writes its checkpoint and raises
+    KeyboardInterrupt (:meth:`check`). A second SIGINT raises KeyboardInterrupt at once. Outside the
+    main thread (where no handler can be installed) Ctrl-C keeps its usual meaning.
+    """
+
+    def __init__(self, what: str = "training") -> None:
+        self.what = what
+        self.requested = False
+        self._old: Any = None
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"\nCtrl-C: the {self.what} stops at the next iteration boundary, after writing a checkpoint "
+              "(Ctrl-C again to stop at once, losing what came after the last checkpoint)", file=sys.stderr, flush=True)
+
+    def __enter__(self) -> StopRequest:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+    def check(self, save: Any) -> None:
+        """At an iteration boundary: when a stop was requested, ``save()`` (the checkpoint) and raise
+        KeyboardInterrupt."""
+        if self.requested:
+            save()
+            raise KeyboardInterrupt
+
+
 # -- what a trainer keeps in its run folder (every trainer of train.trainers uses these) --------------
 _CKPT = re.compile(r"ckpt_(\d+)_(state\.pt|vecnormalize\.npz)")
 
@@ -398,6 +442,9 @@ def open_run(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, 
         stale = clean_stale_tmp(run)
         if stale:
             print(f"removed {len(stale)} temporary file(s) of a write the last session did not finish")
+        if ckpt is None:
+            print(f"{run} has no checkpoint (the last session stopped before its first): training starts from the "
+                  f"beginning", file=sys.stderr, flush=True)
     resumed_at = (ckpt["timesteps"] if ckpt else 0) if resume else None
     if ckpt is not None and ckpt["timesteps"] >= total:
         done = read_json_dict(run / "results.json")

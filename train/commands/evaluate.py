@@ -16,8 +16,17 @@ import contextlib
 from pathlib import Path
 
 from ..limits import SEED_MAX
-from ._args import (MODES, SB3_ZIP_NOTE, add_no_progress, add_set, add_threads, int_range, load_scenario_set,
-                    positive_int, seed)
+from ._args import (
+    MODES,
+    SB3_ZIP_NOTE,
+    add_no_progress,
+    add_set,
+    add_threads,
+    int_range,
+    load_scenario_set,
+    positive_int,
+    seed,
+)
 from ._progress import Counted, options, step_bar
 from .simulate import CONTROLLER_HELP
 

@@ -16,8 +16,18 @@ from pathlib import Path
 from typing import Any
 
 from ..limits import FIXED
-from ._args import (OBJECTIVES, add_no_progress, add_set, add_threads, int_range, iterations, load_scenario_set,
-                    parse_set, positive_float, seed)
+from ._args import (
+    OBJECTIVES,
+    add_no_progress,
+    add_set,
+    add_threads,
+    int_range,
+    iterations,
+    load_scenario_set,
+    parse_set,
+    positive_float,
+    seed,
+)
 
 NAME = "optimize"
 HELP = "optimise open-loop Bernstein defender trajectories (P1/P2/P3, autograd through the simulator)"

@@ -104,7 +104,7 @@ def check_sizes(sc: Any, fmt: str, args: argparse.Namespace) -> None:
     and ``--fps`` against its bound: one line, before anything is simulated."""
     from ..limits import check_count, check_memory, rollout_bytes
 
-    check_count(f"--fps {args.fps:g}", int(math.ceil(args.fps)), FIXED["fps"])
+    check_count(f"--fps {args.fps:g}", math.ceil(args.fps), FIXED["fps"])
     if fmt == "html":
         check_memory(f"--scenario {args.scenario}", 1, rollout_bytes(sc, record_positions=True), "the recorded engagement")
         return

@@ -1,6 +1,7 @@
 """``swarm train --config configs/train/NAME.yaml [--set key=value ...] [--out DIR | --resume DIR]``.
 
-Trains defenders with SB3 (PPO, SAC, TD3) on the batched environments; see
+Trains defenders with SB3 (PPO, SAC, TD3) on the batched environments, or with the project's own
+trainers (``algo: apg``, ``algo: dagger``); see
 :mod:`train.trainers` for the run folder, evaluation and checkpoint behaviour.
 """
 
@@ -15,7 +16,9 @@ import yaml
 from ._args import DEFAULT_THREADS, add_no_progress, add_set, threads
 
 NAME = "train"
-HELP = "Train defender policies with Stable-Baselines3 from a YAML config (resumable)."
+HELP = ("Train defender policies from a YAML config (resumable): PPO, SAC or TD3 with Stable-Baselines3, or the "
+        "project's own trainers, apg (analytic policy gradients through the simulator) and dagger (an MPC teacher "
+        "distilled into a feedback policy).")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import TrainConfig, load_train_config
+    from ..config import TrainConfig, check_plans, config_path, load_train_config
     from ..runs import run_name
     from ..trainers import check_sizes, train
 
@@ -58,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads is not None or cfg.torch_threads is None:  # one default for every command's --threads
         cfg = cfg.model_copy(update={"torch_threads": args.threads or DEFAULT_THREADS})
     check_sizes(cfg, args.overrides)  # before anything is written or imported
+    check_plans(cfg, None if args.resume else config_path(args.config, "train"))
     print(f"run folder: {out}", flush=True)
     args.on_interrupt = f"resume with: swarm train --resume {out}"
     res = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress, overrides=args.overrides)

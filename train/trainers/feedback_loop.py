@@ -22,6 +22,7 @@ from ..evaluation import evaluate_training
 from ..runs import (
     Checkpoints,
     EvalLog,
+    StopRequest,
     atomic_write_bytes,
     open_run,
     purge_tensorboard,
@@ -122,19 +123,21 @@ def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | 
     unit = "it" if algo == "apg" else "round"
     bar = tqdm(total=total, initial=start, desc=f"train {algo}", unit=unit, disable=not progress, dynamic_ncols=True)
     try:
-        for it in range(start, total):
-            scalars, postfix, sim_s = tr.step(it)
-            eng_s += sim_s
-            n = it + 1
-            scalars["train/engagement_seconds"] = eng_s
-            for tag, v in scalars.items():
-                writer.add_scalar(tag, v, n)
-            bar.set_postfix(**postfix)
-            bar.update(1)
-            if cfg.eval.freq and n % cfg.eval.freq == 0 and n < total:
-                evaluate(n)
-            if cfg.checkpoint.freq and n % cfg.checkpoint.freq == 0:
-                save_checkpoint(n)
+        with StopRequest(f"{algo} training") as stop:  # Ctrl-C: a checkpoint after the iteration, then stop
+            for it in range(start, total):
+                scalars, postfix, sim_s = tr.step(it)
+                eng_s += sim_s
+                n = it + 1
+                scalars["train/engagement_seconds"] = eng_s
+                for tag, v in scalars.items():
+                    writer.add_scalar(tag, v, n)
+                bar.set_postfix(**postfix)
+                bar.update(1)
+                if cfg.eval.freq and n % cfg.eval.freq == 0 and n < total and not stop.requested:
+                    evaluate(n)
+                if cfg.checkpoint.freq and n % cfg.checkpoint.freq == 0:
+                    save_checkpoint(n)
+                stop.check(lambda n=n: checkpointer.saved_at == n or save_checkpoint(n))
         bar.close()
         n = total
         if checkpointer.saved_at != n:

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import io
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -57,6 +58,7 @@ from ..evaluation import evaluate_training
 from ..runs import (
     Checkpoints,
     EvalLog,
+    StopRequest,
     atomic_write_bytes,
     open_run,
     purge_tensorboard,
@@ -149,8 +151,10 @@ class _Progress(BaseCallback):
         self._last = start
 
     def _on_step(self) -> bool:
-        self.bar.update(self.num_timesteps - self._last)
-        self._last = self.num_timesteps
+        # SB3 rounds the run up to whole rollouts (n_steps x envs): the bar stops at the config's total
+        done = min(self.num_timesteps, self.bar.total)
+        self.bar.update(done - self._last)
+        self._last = done
         return True
 
     def _on_training_end(self) -> None:
@@ -207,8 +211,11 @@ class _Evaluate(BaseCallback):
             # a residual policy starts as its base (near-zero correction): evaluated at timestep 0
             # the base enters the best-model selection, so the kept best_policy.pt is never worse
             # than the base on this evaluation (PPO fine-tuning can degrade it: docs/ppo_p2_drift.md)
-            self.evaluate()
+            out = self.evaluate()
             self.logger.dump(0)
+            h = out["hvu_survival"]
+            tqdm.write(f"timestep 0 (the residual's base {self.cfg.policy.residual!r}, before training): HVU survival "
+                       f"{h['mean']:.3f} [{h['lo']:.3f}, {h['hi']:.3f}] over {out['runs']} runs", file=sys.stderr)
 
     def evaluate(self, final: bool = False) -> dict[str, Any]:
         venv = self.model.get_vec_normalize_env()
@@ -234,6 +241,21 @@ class _Evaluate(BaseCallback):
         if self._next is not None and self.num_timesteps >= self._next:
             self.evaluate()
             self._next += self.freq
+        return True
+
+
+class _Stop(BaseCallback):
+    """Ctrl-C (:class:`~train.runs.StopRequest`): at the start of the next rollout (after the last update, so
+    the weights and the timestep count agree) write a checkpoint, then stop."""
+
+    def __init__(self, stop: StopRequest, checkpointer: _Checkpoint) -> None:
+        super().__init__()
+        self.stop, self.checkpointer = stop, checkpointer
+
+    def _on_rollout_start(self) -> None:
+        self.stop.check(lambda: self.checkpointer.saved_at == self.model.num_timesteps or self.checkpointer.save())
+
+    def _on_step(self) -> bool:
         return True
 
 
@@ -435,13 +457,15 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
         if resume:
             series.discard_after(start)
             purge_tensorboard(run / "tb", start + 1)  # what was logged at the checkpoint's step stays
-        callbacks = [evaluator, checkpointer]
+        stop = StopRequest("training")
+        callbacks = [evaluator, checkpointer, _Stop(stop, checkpointer)]
         if progress:
             callbacks.insert(0, _Progress(cfg.total_timesteps, start))
         t0 = time.perf_counter()
         if remaining > 0:
-            model.learn(total_timesteps=remaining, callback=CallbackList(callbacks), reset_num_timesteps=ckpt is None,
-                        tb_log_name="run")
+            with stop:  # Ctrl-C: a checkpoint at the next rollout's start, then KeyboardInterrupt
+                model.learn(total_timesteps=remaining, callback=CallbackList(callbacks),
+                            reset_num_timesteps=ckpt is None, tb_log_name="run")
         else:  # only the final evaluation is missing (the last session was killed during it)
             from stable_baselines3.common.utils import configure_logger
 
