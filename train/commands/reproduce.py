@@ -25,11 +25,13 @@ from ._args import add_no_progress, add_threads
 from ._progress import options
 
 NAME = "reproduce"
-HELP = "reproduce the paper's findings (a) optimised vs stationary, (b) P1/P2/P3 against P0; writes docs/"
+HELP = ("reproduce the paper's findings (a) optimised vs stationary, (b) P1/P2/P3 against P0; writes runs/reproduce "
+        "(the report shipped in docs/ is written with --out docs)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="docs", help="folder for the report and figures (default docs/)")
+    p.add_argument("--out", default="runs/reproduce", help="folder for the report and figures (default runs/reproduce; "
+                   "--out docs rewrites the shipped report)")
     p.add_argument("--quick", action="store_true",
                    help="smoke test of the pipeline (small_20v5, 8 s horizon, 2 iterations): every file written, no verdicts")
     p.add_argument("--runs", type=int, default=200, help="P0 realisations")
