@@ -39,6 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
+from train.commands._args import HelpFormatter  # every option's default in --help
+
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -163,7 +165,7 @@ def _bench_vec(cls, scenario: str, n_envs: int, min_time: float, compile: bool, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
     p.add_argument("--min-time", type=float, default=3.0, help="seconds per measurement")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--vec-envs", type=int, default=256)

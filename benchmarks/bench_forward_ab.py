@@ -28,6 +28,8 @@ from pathlib import Path
 
 import torch
 
+from train.commands._args import RawHelpFormatter  # every option's default in --help
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
@@ -54,7 +56,7 @@ def _grad_time(sim, start, steps: int, backward: bool) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=RawHelpFormatter)
     p.add_argument("--rev", required=True, help="the earlier commit")
     p.add_argument("--scenarios", nargs="+", default=["small_20v5", "paper_50v50"])
     p.add_argument("--batch", type=int, default=64)

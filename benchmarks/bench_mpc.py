@@ -26,11 +26,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agents import resolve_controller
 from swarm_env import load_scenario
+from train.commands._args import RawHelpFormatter  # every option's default in --help
 from train.evaluation import evaluate_controller, summary
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=RawHelpFormatter)
     p.add_argument("--plan", required=True, help="swarm optimize run folder or trajectory .npz")
     p.add_argument("--scenario", default="small_20v5")
     p.add_argument("--runs", type=int, default=200)

@@ -30,6 +30,7 @@ from agents.base import StationaryController
 from agents.optimizer import TrajectoryObjective, heuristic_guesses
 from agents.trajectory import TrajectoryController
 from swarm_env import Simulator
+from train.commands._args import RawHelpFormatter  # every option's default in --help
 from train.evaluation import evaluate_controller
 
 
@@ -43,7 +44,7 @@ def best_of(fn, repeat: int) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=RawHelpFormatter)
     ap.add_argument("--scenario", default="paper_100v25")
     ap.add_argument("--mode", default="P2")
     ap.add_argument("--order", type=int, default=15)

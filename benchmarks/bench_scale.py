@@ -37,6 +37,8 @@ import sys
 import time
 from pathlib import Path
 
+from train.commands._args import HelpFormatter  # every option's default in --help
+
 ROOT = Path(__file__).resolve().parent.parent
 VMAS_CODE = r"""
 import json, resource, sys, time, torch, vmas
@@ -222,7 +224,7 @@ def _plot(rows, vm, ns, batches, fits, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
     ap.add_argument("--ns", type=int, nargs="+", default=[100, 1000, 10000])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16])
     ap.add_argument("--paths", nargs="+", default=["all_pairs", "neighbor"], choices=["all_pairs", "neighbor"])

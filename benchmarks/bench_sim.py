@@ -29,6 +29,7 @@ from numpy_peer import NumpyPeer, check_against_reference
 
 from swarm_env import MODES, Simulator, load_scenario
 from swarm_env.sim.reference import RefState, reference_step
+from train.commands._args import HelpFormatter  # every option's default in --help
 
 
 def _best(fn, repeats: int) -> float:
@@ -156,7 +157,7 @@ def bench_batch(sc, b: int, args, dtype, np_step: float, agents: int, into: int)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
     ap.add_argument("--scenario", default="paper_100v25")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
     ap.add_argument("--repeats", type=int, default=3)

@@ -96,7 +96,7 @@ from swarm_env import Scenario, ScenarioError, load_scenario
 
 from .config import ConfigError, format_validation_error, read_config
 from .limits import FIXED, SizeError, max_threads
-from .runs import lock_run_dir, make_run_dir
+from .runs import StopRequest, lock_run_dir, make_run_dir
 
 __all__ = [
     "METRIC_COLUMNS",
@@ -742,7 +742,13 @@ def _die_with_parent(parent: int) -> None:
 
 
 def _init_worker(threads: int, parent: int | None = None) -> None:
+    import signal
+
     import torch
+
+    # Ctrl-C is the driver's (train.runs.StopRequest: no new jobs, the running ones finish and are recorded);
+    # a worker ends with its driver (_die_with_parent)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     if parent is not None:
         _die_with_parent(parent)
@@ -750,8 +756,11 @@ def _init_worker(threads: int, parent: int | None = None) -> None:
 
 
 def run_local(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], None], workers: int | None = None,
-              max_retries: int = 2, log: Callable[[str], None] = print) -> None:
+              max_retries: int = 2, log: Callable[[str], None] = print, stop: Any = None) -> None:
     """A spawn-context process pool with ``workers`` processes (default ``os.cpu_count()``).
+
+    ``stop``: a :class:`train.runs.StopRequest`; once it is requested (Ctrl-C) no job is started, the
+    running ones finish and are recorded, then KeyboardInterrupt.
 
     At most ``workers`` jobs are in flight, so when a worker process dies (the pool breaks) only
     the jobs that were running are charged an attempt; they are re-run in a fresh pool, up to
@@ -773,7 +782,9 @@ def run_local(jobs: list[dict[str, Any]], on_row: Callable[[dict[str, Any]], Non
         broken = False
         try:
             while (queue or running) and not broken:
-                while queue and len(running) < workers:
+                if stop is not None and stop.requested and not running:
+                    raise KeyboardInterrupt
+                while queue and len(running) < workers and not (stop is not None and stop.requested):
                     job = queue.popleft()
                     attempts[job["job_id"]] += 1
                     try:
@@ -974,7 +985,8 @@ def run_sweep(cfg: SweepConfig, out: str | Path, backend: Literal["local", "ray"
 
             if todo:
                 if backend == "local":
-                    run_local(todo, on_row, workers=workers, max_retries=retries, log=say)
+                    with StopRequest("sweep") as stop:  # Ctrl-C: the running jobs finish and are recorded
+                        run_local(todo, on_row, workers=workers, max_retries=retries, log=say, stop=stop)
                 else:
                     run_ray(todo, on_row, address=address, workers=workers, max_retries=retries, log=say)
         finally:

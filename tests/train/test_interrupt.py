@@ -86,3 +86,26 @@ def test_resume_without_a_checkpoint_says_so(tmp_path, capsys):
     assert "has no checkpoint (the last session stopped before its first): training starts from the beginning" \
         in capsys.readouterr().err
     assert res["timesteps"] == 160 and json.loads((out / "results.json").read_text())["timesteps"] == 160
+
+
+@pytest.mark.slow  # two process pools (each worker imports torch): about 30 s quiet, 2 min at load 8
+def test_sweep_sigint_lets_the_running_jobs_finish_and_a_rerun_does_the_rest(tmp_path):
+    from train.sweep import load_sweep_config, read_results, run_sweep
+
+    cfg = load_sweep_config({
+        "name": "ctrl_c", "base": {"kind": "python", "scenario": "small_20v5", "function": "tests.train.test_sweep:fine"},
+        "grid": {"arg.x": list(range(6))}, "execution": {"workers": 1}})
+    out = tmp_path / "sweep"
+    sent = []
+
+    def log(line: str) -> None:  # Ctrl-C as the first job's row is printed
+        if "[1/" in line and not sent:
+            sent.append(line)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(cfg, out, log=log, summary=False)
+    done = read_results(out / "results.csv")
+    assert 1 <= len(done) < 6 and all(r["status"] == "ok" for r in done)
+    res = run_sweep(cfg, out, log=lambda s: None, summary=False)
+    assert res["skipped"] == len(done) and res["ran"] == 6 - len(done) and res["ok"] == 6 - len(done)

@@ -40,6 +40,13 @@ class HelpFormatter(argparse.HelpFormatter):
     """Every option's default in ``--help``: appended as ``(default: X)`` unless the help text
     already says it, or there is none to show (None, a flag's False)."""
 
+    def add_argument(self, action: argparse.Action) -> None:
+        if action.help is None and action.option_strings and not any(
+                action.default is v for v in (None, False, argparse.SUPPRESS)):  # an option with no help text
+            default = " ".join(map(str, action.default)) if isinstance(action.default, list) else "%(default)s"
+            action.help = f"(default: {default})"
+        super().add_argument(action)
+
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         if ("default" in text or any(action.default is v for v in (None, False, argparse.SUPPRESS))
@@ -47,6 +54,10 @@ class HelpFormatter(argparse.HelpFormatter):
             return text
         default = " ".join(map(str, action.default)) if isinstance(action.default, list) else "%(default)s"
         return f"{text} (default: {default})"
+
+
+class RawHelpFormatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """:class:`HelpFormatter` that keeps a description's line breaks (the benchmark scripts' docstrings)."""
 
 
 def _whole(text: str, lo: int, hi: int | None) -> int:

@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 NAME = "bench"
-HELP = "Run a benchmark from benchmarks/ (sim, env, opt, ...); extra arguments go to the script."
+HELP = ("Run a benchmark from benchmarks/ (sim, env, opt, ...); extra arguments go to the script "
+        "(swarm bench NAME --help: its options and their defaults).")
 
 BENCH_DIR = Path(__file__).resolve().parents[2] / "benchmarks"
 
