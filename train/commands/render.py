@@ -3,8 +3,8 @@ replay of one engagement.
 
 Example::
 
-    swarm render --scenario small_20v5 --mode P2 --controller stationary --out episode.gif
-    swarm render --scenario small_20v5 --mode P0 --controller greedy --out replay.html
+    swarm render --scenario small_20v5 --mode P2 --controller stationary --out runs/episode.gif
+    swarm render --scenario small_20v5 --mode P0 --controller greedy --out runs/replay.html
 
 The format is ``--format`` or, without it, the suffix of ``--out``; it is checked (and the writer
 looked up) before anything is simulated. The HTML replay (:mod:`swarm_env.viz.replay`) is one
