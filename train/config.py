@@ -376,7 +376,9 @@ def check_plans(cfg: TrainConfig, source: str | os.PathLike[str] | None = None) 
     it in a ``# The plan first: swarm optimize ... --out PATH`` line; else the default optimisation of the
     config's scenario). Relative plan paths are read from the current folder."""
     commands: dict[str, str] = {}
-    if source is not None and Path(source).is_file():
+    if source is None:  # a shipped (or $SWARM_CONFIG_DIR) config of that name says how its plan is built
+        source = config_dir() / "train" / f"{cfg.name}.yaml"
+    if Path(source).is_file():
         commands = {m.group(2): m.group(1) for m in _PLAN_COMMAND.finditer(Path(source).read_text())}
     for field, path in plan_paths(cfg):
         p = Path(path)

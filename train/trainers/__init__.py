@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from ..config import TrainConfig
+from ..config import TrainConfig, check_plans
 from ..runs import lock_run_dir
 
 __all__ = ["check_sizes", "train"]
@@ -32,7 +32,8 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list
 
     Every size of ``cfg`` is checked against its bound first (:func:`train.limits.check_train_config`:
     the networks, the environments' batch, the buffers, the evaluation batch), before an environment
-    is built; ``overrides``: the ``--set`` items that gave ``cfg``, named by a refused size.
+    is built; ``overrides``: the ``--set`` items that gave ``cfg``, named by a refused size. A missing plan
+    (:func:`train.config.check_plans`) is refused naming the command that builds it.
 
     The folder is locked for the whole call: a second training on it fails at once (ValueError).
     Returns the run summary (also written to ``RUN/results.json``); resuming a finished run returns
@@ -42,6 +43,7 @@ def train(cfg: TrainConfig, out: str | Path, *, resume: bool = False, argv: list
     if resume and not (run / "config.yaml").exists():
         raise FileNotFoundError(f"--resume {run}: not a training run folder (no config.yaml)")
     check_sizes(cfg, overrides)
+    check_plans(cfg)
     with lock_run_dir(run, "training run", ".train.lock"):
         if cfg.algo == "apg":  # the project's own trainers, same run folder
             from .apg import train_apg
