@@ -324,8 +324,11 @@ def config_path(spec: str | os.PathLike[str], subdir: str) -> Path:
     """The file a config spec names: a path to a file, else ``configs/SUBDIR/NAME.yaml`` (a folder named like
     the config, e.g. a run folder, never shadows it)."""
     path = Path(spec)
+    named = config_dir() / subdir / f"{spec}.yaml"
+    if path.is_dir() and not (named.is_file() and len(path.parts) == 1):
+        return path  # a folder given as a path: read_config says it is one
     if not path.is_file() and not path.suffix:
-        path = config_dir() / subdir / f"{spec}.yaml"
+        path = named
     return path
 
 
@@ -338,7 +341,7 @@ def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind
     else:
         path = config_path(spec, subdir)
         if path.is_dir():
-            raise ConfigError(f"{kind} config {str(spec)!r} is a folder, expected a YAML file or a config name")
+            raise ConfigError(f"{kind} config {str(spec)!r} is a directory, expected a YAML file or a config name")
         if not path.exists():
             known = sorted(p.stem for p in (config_dir() / subdir).glob(pattern))
             raise ConfigError(f"{kind} config {str(spec)!r} not found; give a path or one of {known}")

@@ -295,15 +295,15 @@ def load_scenario(spec: str | os.PathLike[str] | Scenario | dict[str, Any] | Non
     if isinstance(spec, dict):
         return _build({**spec, **overrides}, source="mapping")
     path = Path(spec)
+    named = scenario_dir() / f"{spec}.yaml"
     # a name is a shipped scenario unless it is a path to a file: a folder of that name (a run folder
     # called like the scenario) never shadows it
+    if path.is_dir() and not (named.is_file() and len(path.parts) == 1):
+        raise ScenarioError(f"scenario {str(path)!r} is a directory, expected a YAML file or a scenario name")
     if path.suffix in (".yaml", ".yml") or path.is_file():
-        if path.is_dir():
-            raise ScenarioError(f"scenario {str(path)!r} is a folder, expected a YAML file")
         if not path.exists():
             raise ScenarioError(f"scenario file {str(path)!r} does not exist")
         return Scenario.from_yaml(path, **overrides)
-    named = scenario_dir() / f"{spec}.yaml"
     if not named.exists():
         raise ScenarioError(
             f"unknown scenario {str(spec)!r}: give a YAML path or one of {available_scenarios()}"

@@ -73,7 +73,9 @@ def test_evaluate_cli_heldout_layouts_and_dtype(tmp_path) -> None:
                  "--dtype", "float64", "--set", "t_final=4", "--out", str(out), "--no-progress"]) == 0
     e = json.loads((out / "evaluation.json").read_text())
     assert e["runs"] == 6 and e["layouts"] == [HELDOUT_LAYOUT_BASE, HELDOUT_LAYOUT_BASE + 1]
-    assert main(["evaluate", "--controller", "greedy", "--scenario", "small_20v5", "--heldout-layouts", "-1"]) == 2
+    with pytest.raises(SystemExit) as exc:  # refused when the arguments are parsed
+        main(["evaluate", "--controller", "greedy", "--scenario", "small_20v5", "--heldout-layouts", "-1"])
+    assert exc.value.code == 2
 
 
 def test_compare_config_errors_name_the_key_with_a_did_you_mean() -> None:

@@ -45,7 +45,8 @@ def test_user_errors_are_one_line(files, capsys, argv, needle):
 def test_evaluate_rejects_non_positive_counts_at_parse_time(capsys, option):
     with pytest.raises(SystemExit) as exc:
         main(["evaluate", "--controller", "stationary", option, "-1"])
-    assert exc.value.code == 2 and f"argument {option}: expected a whole number >= 1" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and f"argument {option}: expected a whole number" in err and "got -1" in err, err
 
 
 def test_a_full_disk_is_a_one_line_error_and_leaves_no_partial_file(tmp_path, capsys, monkeypatch):
