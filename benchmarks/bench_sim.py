@@ -29,6 +29,7 @@ from numpy_peer import NumpyPeer, check_against_reference
 
 from swarm_env import MODES, Simulator, load_scenario
 from swarm_env.sim.reference import RefState, reference_step
+from train.commands._args import HelpFormatter  # every option's default in --help
 
 
 def _best(fn, repeats: int) -> float:
@@ -156,7 +157,7 @@ def bench_batch(sc, b: int, args, dtype, np_step: float, agents: int, into: int)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
     ap.add_argument("--scenario", default="paper_100v25")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
     ap.add_argument("--repeats", type=int, default=3)
@@ -168,7 +169,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "is still ~12 from the defenders (no pair within either damage kernel's range); at 650 "
                          "it is among them (a third of the attacker-defender pairs within range)")
     ap.add_argument("--compiled", action="store_true", help="also time the torch.compile'd all-pairs kernel (P2)")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own, all cores)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as every swarm command)")
     ap.add_argument("--out", default="benchmarks/results/bench_sim.json")
     args = ap.parse_args(argv)
     if args.threads:

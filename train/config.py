@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -189,11 +190,13 @@ class TrainConfig(PolicySpec):
             return self
         if self.dagger is not None:
             raise ValueError(f"dagger: is the section of algo dagger, not of algo {self.algo}; remove it or set algo: dagger")
-        cls = algo_class(self.algo)
         managed = sorted(set(self.algo_kwargs) & _MANAGED)
         if managed:
             raise ValueError(f"algo_kwargs: {managed} are set by the trainer (use the config's own fields)")
-        allowed = set(inspect.signature(cls.__init__).parameters) - _MANAGED - {"self"}
+        if set(self.algo_kwargs) <= SB3_HYPERPARAMETERS[self.algo]:  # known without importing SB3 (and torch)
+            return self
+        cls = algo_class(self.algo)
+        allowed = sb3_hyperparameters(cls)
         unknown = sorted(set(self.algo_kwargs) - allowed)
         if unknown:
             raise ValueError(
@@ -219,6 +222,28 @@ class TrainConfig(PolicySpec):
 
 # trainer-owned arguments of the SB3 constructors
 _MANAGED = {"policy", "env", "seed", "verbose", "tensorboard_log", "policy_kwargs", "device", "_init_setup_model"}
+#: the hyperparameters of SB3 2.x's PPO / SAC / TD3 a config may set (their constructors' parameters less
+#: :data:`_MANAGED`): a config that sets only these is checked without importing SB3 (torch); any other key
+#: is looked up in the installed SB3's signature. tests/train/test_first_minutes.py checks they agree.
+SB3_HYPERPARAMETERS: dict[str, frozenset[str]] = {
+    "ppo": frozenset({"batch_size", "clip_range", "clip_range_vf", "ent_coef", "gae_lambda", "gamma", "learning_rate",
+                      "max_grad_norm", "n_epochs", "n_steps", "normalize_advantage", "rollout_buffer_class",
+                      "rollout_buffer_kwargs", "sde_sample_freq", "stats_window_size", "target_kl", "use_sde",
+                      "vf_coef"}),
+    "sac": frozenset({"action_noise", "batch_size", "buffer_size", "ent_coef", "gamma", "gradient_steps",
+                      "learning_rate", "learning_starts", "n_steps", "optimize_memory_usage", "replay_buffer_class",
+                      "replay_buffer_kwargs", "sde_sample_freq", "stats_window_size", "target_entropy",
+                      "target_update_interval", "tau", "train_freq", "use_sde", "use_sde_at_warmup"}),
+    "td3": frozenset({"action_noise", "batch_size", "buffer_size", "gamma", "gradient_steps", "learning_rate",
+                      "learning_starts", "n_steps", "optimize_memory_usage", "policy_delay", "replay_buffer_class",
+                      "replay_buffer_kwargs", "stats_window_size", "target_noise_clip", "target_policy_noise", "tau",
+                      "train_freq"}),
+}
+
+
+def sb3_hyperparameters(cls: Any) -> set[str]:
+    """The hyperparameters the installed SB3 class ``cls`` takes (its constructor's parameters less the managed)."""
+    return set(inspect.signature(cls.__init__).parameters) - _MANAGED - {"self"}
 
 
 
@@ -295,6 +320,18 @@ def config_dir() -> Path:
     return Path(env) if env else config_root()
 
 
+def config_path(spec: str | os.PathLike[str], subdir: str) -> Path:
+    """The file a config spec names: a path to a file, else ``configs/SUBDIR/NAME.yaml`` (a folder named like
+    the config, e.g. a run folder, never shadows it)."""
+    path = Path(spec)
+    named = config_dir() / subdir / f"{spec}.yaml"
+    if path.is_dir() and not (named.is_file() and len(path.parts) == 1):
+        return path  # a folder given as a path: read_config says it is one
+    if not path.is_file() and not path.suffix:
+        path = named
+    return path
+
+
 def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind: str,
                 overrides: list[str] | None = None, pattern: str = "*.yaml") -> tuple[dict[str, Any], str]:
     """The mapping of a config given by name (``configs/SUBDIR/NAME.yaml``), path or dict, with
@@ -302,9 +339,9 @@ def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind
     if isinstance(spec, dict):
         data, source = spec, "mapping"
     else:
-        path = Path(spec)
-        if not path.exists() and not path.suffix:
-            path = config_dir() / subdir / f"{spec}.yaml"
+        path = config_path(spec, subdir)
+        if path.is_dir():
+            raise ConfigError(f"{kind} config {str(spec)!r} is a directory, expected a YAML file or a config name")
         if not path.exists():
             known = sorted(p.stem for p in (config_dir() / subdir).glob(pattern))
             raise ConfigError(f"{kind} config {str(spec)!r} not found; give a path or one of {known}")
@@ -317,6 +354,43 @@ def read_config(spec: str | os.PathLike[str] | dict[str, Any], subdir: str, kind
         data.setdefault("name", path.stem)
         source = str(path)
     return apply_overrides(data, overrides), source
+
+
+_PLAN_COMMAND = re.compile(r"#\s*The plan first:\s*(swarm optimize .*?--out\s+(\S+))\s*$", re.M)
+
+
+def plan_paths(cfg: TrainConfig) -> list[tuple[str, str]]:
+    """The plans (``swarm optimize`` run folders or trajectory files) a config reads: ``(field, path)`` from
+    ``policy.residual: plan:PATH`` and ``dagger.teacher: mpc:PATH`` / ``plan:PATH``."""
+    out = []
+    specs = [("policy.residual", cfg.policy.residual)]
+    if cfg.dagger is not None:
+        specs.append(("dagger.teacher", cfg.dagger.teacher))
+    for field, spec in specs:
+        kind, colon, rest = (spec or "").partition(":")
+        path = rest.partition("?")[0]
+        if colon and kind in ("plan", "mpc") and path:
+            out.append((field, path))
+    return out
+
+
+def check_plans(cfg: TrainConfig, source: str | os.PathLike[str] | None = None) -> None:
+    """Refuse a config whose plan is missing, naming the command that builds it (the shipped configs say
+    it in a ``# The plan first: swarm optimize ... --out PATH`` line; else the default optimisation of the
+    config's scenario). Relative plan paths are read from the current folder."""
+    commands: dict[str, str] = {}
+    if source is None:  # a shipped (or $SWARM_CONFIG_DIR) config of that name says how its plan is built
+        source = config_dir() / "train" / f"{cfg.name}.yaml"
+    if Path(source).is_file():
+        commands = {m.group(2): m.group(1) for m in _PLAN_COMMAND.finditer(Path(source).read_text())}
+    for field, path in plan_paths(cfg):
+        p = Path(path)
+        if p.is_file() or (p / "trajectory.npz").is_file():
+            continue
+        build = commands.get(path) or f"swarm optimize --scenario {cfg.scenario} --mode P2 --out {path}"
+        where = "" if p.is_absolute() else f" (relative to the current folder, {Path.cwd()})"
+        raise ValueError(f"{field} reads the plan {path}, which does not exist{where}: build it first with "
+                         f"`{build}`")
 
 
 def load_train_config(spec: str | os.PathLike[str] | dict[str, Any], overrides: list[str] | None = None) -> TrainConfig:

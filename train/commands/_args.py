@@ -40,6 +40,13 @@ class HelpFormatter(argparse.HelpFormatter):
     """Every option's default in ``--help``: appended as ``(default: X)`` unless the help text
     already says it, or there is none to show (None, a flag's False)."""
 
+    def add_argument(self, action: argparse.Action) -> None:
+        if action.help is None and action.option_strings and not any(
+                action.default is v for v in (None, False, argparse.SUPPRESS)):  # an option with no help text
+            default = " ".join(map(str, action.default)) if isinstance(action.default, list) else "%(default)s"
+            action.help = f"(default: {default})"
+        super().add_argument(action)
+
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         if ("default" in text or any(action.default is v for v in (None, False, argparse.SUPPRESS))
@@ -47,6 +54,10 @@ class HelpFormatter(argparse.HelpFormatter):
             return text
         default = " ".join(map(str, action.default)) if isinstance(action.default, list) else "%(default)s"
         return f"{text} (default: {default})"
+
+
+class RawHelpFormatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """:class:`HelpFormatter` that keeps a description's line breaks (the benchmark scripts' docstrings)."""
 
 
 def _whole(text: str, lo: int, hi: int | None) -> int:
@@ -155,10 +166,23 @@ def check_writable_file(path: Any, option: str = "--out") -> None:
         probe = probe.parent
     if not probe.is_dir():
         raise ValueError(f"{option} {path}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ValueError(f"{option} {path}: cannot write into {probe} (permission denied); choose another {option}")
+    if not os.access(probe, os.W_OK | os.X_OK) or not _can_create_in(probe):
+        raise ValueError(f"{option} {path}: cannot write into {probe} (permission denied or a read-only file "
+                         f"system); choose another {option}")
     if p.exists() and not os.access(p, os.W_OK):
         raise ValueError(f"{option} {path}: the file exists and cannot be overwritten (permission denied)")
+
+
+def _can_create_in(folder: Any) -> bool:
+    """Whether a file can be created in ``folder`` (tried: os.access says yes to root on /proc or on a read-only
+    mount); the probe is removed at once."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".swarm-probe-"):
+            return True
+    except OSError:
+        return False
 
 
 def stderr_line(text: str) -> None:
