@@ -19,8 +19,10 @@ os.environ.setdefault("SWARM_NO_COMPILE", "1")
 
 @pytest.fixture
 def compile_enabled(monkeypatch):
-    """Compilation on for this test (SWARM_NO_COMPILE removed; restored afterwards)."""
+    """Compilation on for this test (SWARM_NO_COMPILE removed; restored afterwards), the first compiled
+    decision waiting for its build (SWARM_COMPILE_WAIT=1; the tests of the background build remove it)."""
     monkeypatch.delenv("SWARM_NO_COMPILE", raising=False)
+    monkeypatch.setenv("SWARM_COMPILE_WAIT", "1")
 
 
 @pytest.fixture(autouse=True, scope="session")

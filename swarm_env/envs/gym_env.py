@@ -13,8 +13,10 @@ Same keyword arguments as :func:`swarm_env.hvu_defense_v0.parallel_env` (but ``s
 no per-agent actions to reject); an unknown one raises ``TypeError`` in Python's wording ("got an
 unexpected keyword argument 'frameskip'", on which TorchRL's ``GymEnv`` retries without it).
 ``metadata["render_fps"]`` is the decision rate. As there, each decision is compiled by default
-(``compile=None``; the first ``step`` compiles, ``compile=False`` or ``SWARM_NO_COMPILE=1`` runs
-eagerly); ``gymnasium.make_vec`` (one env per copy) shares the compiled function within a process. ``terminated`` follows
+(``compile=None``; ``compile=False`` or ``SWARM_NO_COMPILE=1`` runs eagerly) and the first ``step``
+never waits for the compiler: it steps eagerly until the configuration's package, built in a
+background process the first time (or ahead by ``swarm warmup``), is in the cache, then runs it;
+``gymnasium.make_vec`` (one env per copy) shares the package within a process. ``terminated`` follows
 the whole-engagement rules (P0: HVU or every attacker destroyed; P3: every attacker dropped);
 ``truncated`` is t_f (or ``max_cycles`` decisions). Actions of destroyed or dropped defenders
 are ignored. ``info`` carries ``hvu_q`` and the survivors.

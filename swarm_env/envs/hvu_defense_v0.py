@@ -91,9 +91,10 @@ Episode End
 
 Arguments
 ---------
-``parallel_env(scenario="small_20v5", mode=None, render_mode=None, strict=False, action_repeat=None,
-k_attackers=8, k_defenders=4, shaping_attackers=0.0, shaping_defenders=0.0, max_cycles=None,
-obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, reward="survival", **overrides)``
+``parallel_env(scenario="small_20v5", mode=None, render_mode=None, strict=False, keep_dead=False,
+action_repeat=None, k_attackers=8, k_defenders=4, shaping_attackers=0.0, shaping_defenders=0.0,
+max_cycles=None, obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, reward="survival",
+**overrides)``
 
 * ``scenario``: name (``small_20v5``, ``paper_100v25``, ``paper_50v50``), YAML path, mapping or Scenario.
 * ``mode``: "P0" ... "P3" (default the scenario's).
@@ -102,6 +103,10 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, reward="survival
   decision, rounded; 2 by default, the class's value).
 * ``strict``: reject actions of departed agents (``ValueError``) and a step after the end
   (``RuntimeError``) instead of ignoring them. Default False.
+* ``keep_dead``: keep destroyed (P0) and dropped (P3) defenders in ``agents`` until the episode ends,
+  with zero observations and reward 0, their actions dropped (the environment inside
+  :class:`swarm_env.envs.wrappers.KeepDeadDefenders`), for learners with a fixed set of agents per
+  episode (skrl's IPPO / MAPPO, AgileRL). Default False: the dead leave ``agents`` (PettingZoo's rule).
 * ``action_repeat``: physics steps per decision (default ``round(0.5 / dt)``).
 * ``k_attackers``, ``k_defenders``: observation sizes.
 * ``shaping_attackers``, ``shaping_defenders``: reward weights.
@@ -110,16 +115,19 @@ obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None, reward="survival
 * ``max_cycles``: truncate after this many decisions.
 * ``obs_clip``: scaled positions and velocities are clipped to +-obs_clip.
 * ``device``, ``dtype``: of the simulator (torch device, float32 or float64).
-* ``compile``: run each decision as one ``torch.compile``'d function (``Simulator.decide`` with
-  ``compiled=True``): the ``action_repeat`` physics steps and the readout of the new state
-  (observations, reward, termination, infos; :class:`swarm_env.envs.episode.Readout`) in one fused
-  graph. On by default (None: True unless the environment variable ``SWARM_NO_COMPILE`` is set);
-  ``compile=False`` runs eagerly. The same results to float rounding, and several times faster per
-  step at B = 1 (docs/performance.md). The first ``step`` of a configuration compiles, once per
-  process: about a minute on a 2-core CPU the first time (a notice is logged on the ``swarm_env``
-  logger when it takes more than a few seconds), seconds afterwards, when torch's on-disk cache
-  (``$TORCHINDUCTOR_CACHE_DIR``, else ``~/.cache/swarm_env/torchinductor``) holds the kernels.
-  Falls back to eager with one warning if compilation fails or no C++ compiler is found.
+* ``compile``: run each decision compiled (``Simulator.decide`` with ``compiled=True``): the
+  ``action_repeat`` physics steps and the readout of the new state (observations, reward,
+  termination, infos; :class:`swarm_env.envs.episode.Readout`) as one ahead-of-time package. On by
+  default (None: True unless the environment variable ``SWARM_NO_COMPILE`` is set); ``compile=False``
+  runs eagerly. Several times faster per step at B = 1 (docs/performance.md), the same results to
+  float rounding (not bit for bit: inductor fuses and reorders float operations; about 1e-6 relative
+  per decision in float32). The first ``step`` never waits for the compiler: with the package of the
+  configuration in the cache (``$TORCHINDUCTOR_CACHE_DIR``, else ``~/.cache/swarm_env/torchinductor``,
+  folder ``aot``) it is loaded in milliseconds; without, the environment steps eagerly, builds the
+  package in a background process (minutes on CPU, once per configuration, logged once on the
+  ``swarm_env`` logger) and switches to it when it is ready. ``swarm warmup`` builds packages ahead
+  (then every decision runs compiled); ``SWARM_COMPILE_WAIT=1`` makes the first ``step`` wait for the
+  build instead. Falls back to eager with one notice if the build fails or no C++ compiler is found.
 * ``**overrides``: any Scenario field (``t_final=5``, ``n_attackers=10``, ...); an unknown keyword
   raises ``TypeError`` in Python's wording ("got an unexpected keyword argument 'frameskip'",
   which TorchRL's ``GymEnv`` relies on) with the known ones.
@@ -294,9 +302,22 @@ class raw_env(EnvRendering, ParallelEnv):
         return "hvu_defense_v0"
 
 
-def parallel_env(**kwargs: Any) -> raw_env:
-    """The native ParallelEnv (keyword arguments: see the module docstring)."""
-    return raw_env(**kwargs)
+def parallel_env(*, keep_dead: bool = False, **kwargs: Any):
+    """The native ParallelEnv (keyword arguments: see the module docstring).
+
+    ``keep_dead=True``: destroyed (P0) or dropped (P3) defenders stay in ``agents`` until the episode
+    ends, observing zeros with reward 0, their actions dropped (:class:`swarm_env.envs.wrappers.KeepDeadDefenders`
+    around the environment): for learners that assume a fixed set of agents per episode (skrl's IPPO /
+    MAPPO, AgileRL; docs/rl-libraries.md).
+    """
+    if not isinstance(keep_dead, bool):
+        raise TypeError(f"keep_dead must be True or False, got {keep_dead!r}")
+    env = raw_env(**kwargs)
+    if keep_dead:
+        from .wrappers import KeepDeadDefenders
+
+        return KeepDeadDefenders(env)
+    return env
 
 
 class CheckActionWrapper(BaseWrapper):
@@ -314,13 +335,14 @@ class CheckActionWrapper(BaseWrapper):
 
 
 def env(**kwargs: Any):
-    """The AEC view: ``parallel_to_aec`` of the ParallelEnv, with the usual wrappers.
+    """The AEC view: ``parallel_to_aec`` of the ParallelEnv (``keep_dead`` as in :func:`parallel_env`),
+    with the usual wrappers.
 
     ``CheckActionWrapper`` rejects NaN / infinite / misshapen actions with ``ValueError``,
     ``ClipOutOfBoundsWrapper`` clips out-of-bound actions (with a warning) and
     ``OrderEnforcingWrapper`` raises on use before ``reset``.
     """
-    aec = parallel_to_aec(raw_env(**kwargs))
+    aec = parallel_to_aec(parallel_env(**kwargs))
     aec = wrappers.ClipOutOfBoundsWrapper(aec)
     aec = CheckActionWrapper(aec)
     return wrappers.OrderEnforcingWrapper(aec)

@@ -28,14 +28,19 @@ and the compiled all-pairs kernel (:mod:`swarm_env.sim.kernels.compiled`) uses t
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import getpass
 import hashlib
+import importlib
 import inspect
+import json
 import logging
 import os
 import platform
 import re
+import shutil
+import subprocess
 import sys
 import tempfile
 import threading
@@ -52,9 +57,10 @@ import torch
 
 from ..files import private_dir, trusted_file
 
-__all__ = ["AotRunner", "DecisionSpec", "aot_enabled", "aot_package_path", "build_aot_package", "cache_scope",
-           "compile_cache_dir", "compiled_decision", "decision_compile_seconds", "load_aot_package",
-           "missing_compiler", "reset_compiled_decisions", "slow_compile_notice"]
+__all__ = ["AotRunner", "DecisionSpec", "aot_enabled", "aot_package_path", "background_builds_enabled",
+           "build_aot_package", "cache_scope", "compile_cache_dir", "compiled_decision", "decision_compile_seconds",
+           "load_aot_package", "missing_compiler", "reset_compiled_decisions", "slow_compile_notice",
+           "wait_for_packages"]
 
 log = logging.getLogger("swarm_env")
 
@@ -181,7 +187,7 @@ def slow_compile_notice(what: str) -> Iterator[None]:
 
 # -- ahead-of-time packages (the environments' decision) -------------------------------------------
 # Bump when the package layout or the meaning of the key changes: older packages are then ignored.
-_AOT_FORMAT = 1
+_AOT_FORMAT = 2  # 2: built for one thread whatever torch's thread count (no longer in the key)
 
 
 def _read_sources_digest() -> str:
@@ -227,15 +233,16 @@ def aot_package_path(description: str, extra_files: Sequence[str | os.PathLike] 
 
     ``description`` must name everything the traced function depends on beyond code (the caller's
     constants, shapes, dtypes, device); the key adds the source of this package's modules and of
-    ``extra_files``, the torch build, the Python version, the CPU (model and flags) and torch's
-    thread count (inductor's C++ kernels fix their OpenMP thread count at build time).
+    ``extra_files``, the torch build, the Python version and the CPU (model and flags). Not torch's
+    thread count: inductor's C++ kernels fix their OpenMP thread count at build time, so every package
+    is built for one thread (:func:`build_aot_package`), and one package serves every thread count
+    (a decision of one or a few engagements is far too small for a parallel region to pay).
     """
     if not _aot["enabled"]:
         return None
     h = hashlib.sha256()
     for part in (f"swarm_env aot {_AOT_FORMAT}", description, _sources_digest(), torch.__version__,
-                 str(getattr(torch.version, "git_version", "")), sys.version, _cpu_fingerprint(),
-                 f"threads={torch.get_num_threads()}"):
+                 str(getattr(torch.version, "git_version", "")), sys.version, _cpu_fingerprint()):
         h.update(part.encode() + b"\0")
     for f in extra_files:
         h.update(Path(f).read_bytes() + b"\0")
@@ -294,10 +301,36 @@ def _check_sources_unchanged() -> None:
         raise RuntimeError("the modules of swarm_env changed on disk since this process imported them")
 
 
+@contextlib.contextmanager
+def _private_temp_dir() -> Iterator[Path]:
+    """A new private folder as the temp directory of the block (``tempfile`` and ``$TMPDIR``, which the
+    C++ compiler inductor runs reads too), deleted with everything in it afterwards: AOTInductor leaves
+    an ``aotinductor_*`` folder of some megabytes in the temp directory per build."""
+    path = Path(tempfile.mkdtemp(prefix="swarm_env-aot-"))
+    old_tempdir, old_env = tempfile.tempdir, os.environ.get("TMPDIR")
+    tempfile.tempdir = str(path)
+    os.environ["TMPDIR"] = str(path)
+    try:
+        yield path
+    finally:
+        tempfile.tempdir = old_tempdir
+        if old_env is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = old_env
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def build_aot_package(fn: Callable[..., tuple[torch.Tensor, ...]], args: Sequence[torch.Tensor], path: Path) -> None:
     """Export ``fn`` (a pure function of tensors, traced at ``args``' shapes) and compile it into the
-    package ``path`` (written atomically; the directory is created private). Raises on any failure."""
+    package ``path`` (written atomically; the directory is created private). Raises on any failure.
+
+    The kernels are built for one thread (inductor's ``cpp.threads = 1``: no OpenMP region, whatever
+    torch's thread count), so the package is valid and the same for every thread count; the build
+    runs in a private temp directory that is deleted afterwards.
+    """
     import torch._inductor
+    import torch._inductor.config as inductor_config
 
     class Decision(torch.nn.Module):
         def forward(self, *a):
@@ -309,7 +342,8 @@ def build_aot_package(fn: Callable[..., tuple[torch.Tensor, ...]], args: Sequenc
     _check_sources_unchanged()
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.pt2")
     try:
-        with warnings.catch_warnings(), torch.no_grad():
+        with (warnings.catch_warnings(), torch.no_grad(), _private_temp_dir(),
+              inductor_config.patch({"cpp.threads": 1})):
             warnings.simplefilter("ignore")  # torch's own deprecation notices while exporting
             ep = torch.export.export(Decision(), tuple(args), strict=False)
             torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp))
@@ -353,7 +387,10 @@ class DecisionSpec:
 
 # one compiled function per spec; "failed" disables compilation for the process
 # "loaded" / "built": first calls served by an ahead-of-time package loaded from the cache / built now
-_decisions: dict = {"fns": {}, "seconds": 0.0, "failed": None, "loaded": 0, "built": 0, "aot_notice": False}
+# "builds": background builds by spec (:class:`_Build`); "eager": specs whose background build failed
+# (eager for the rest of the process); "switched": decisions that moved from eager to a background-built package
+_decisions: dict = {"fns": {}, "seconds": 0.0, "failed": None, "loaded": 0, "built": 0, "aot_notice": False,
+                    "builds": {}, "eager": set(), "switched": 0}
 
 
 def decision_compile_seconds() -> float:
@@ -363,7 +400,8 @@ def decision_compile_seconds() -> float:
 
 def reset_compiled_decisions() -> None:
     """Forget the compiled decision functions and any failure (the next compiled call compiles again)."""
-    _decisions.update(fns={}, seconds=0.0, failed=None, loaded=0, built=0, aot_notice=False)
+    _decisions.update(fns={}, seconds=0.0, failed=None, loaded=0, built=0, aot_notice=False, builds={}, eager=set(),
+                      switched=0)
 
 
 def _own_code(fn: Callable, spec: DecisionSpec) -> Callable:
@@ -423,6 +461,17 @@ def compiled_decision(spec: DecisionSpec, args: tuple[torch.Tensor, ...],
             msg = str(exc).splitlines()[0] if str(exc) else ""
             _decision_fallback(f"{type(exc).__name__}: {msg}"[:300])
             return None
+    if spec in _decisions["eager"]:
+        return None
+    build = _decisions["builds"].get(spec)
+    if build is not None and build.owner == os.getpid():  # (a forked child starts its own, below)
+        runner = build.poll(args)
+        if runner is None:
+            return None  # still building (or just failed): this decision eagerly
+        _decisions["builds"].pop(spec, None)
+        _decisions["fns"][spec] = runner
+        _decisions["switched"] += 1
+        return runner(*args)
     t0 = time.perf_counter()
     first = _first_decision(spec, args, make)
     if first is None:
@@ -450,6 +499,8 @@ def _first_decision(spec: DecisionSpec, args: tuple, make: Callable):
                 return runner, out
             except Exception as exc:  # a package that loads but cannot run: build it again
                 _aot_notice(f"running {path.name} failed", exc)
+        if background_builds_enabled() and _start_background_build(spec, path, args, make):
+            return None  # this decision eagerly; compiled_decision polls the build from the next one on
     missing = missing_compiler(spec.device)
     if missing is not None:  # fall back at once, not after tracing the decision
         _decision_fallback(missing)
@@ -519,3 +570,287 @@ def _aot_notice(what: str, exc: Exception) -> None:
     _decisions["aot_notice"] = True
     msg = str(exc).splitlines()[0] if str(exc) else ""
     log.warning("swarm_env: %s (%s: %s); using torch.compile instead", what, type(exc).__name__, msg[:300])
+
+
+# -- background builds: eager at once, compiled when the package is ready ----------------------------
+# The environments' decision is never waited for: the first compiled call of a spec with no package in
+# the cache starts a separate Python process that builds it (a process, not a thread: export and
+# inductor hold the GIL for seconds at a time, and the C++ compiler would compete with the stepping
+# thread for it), niced, with its own private temp directory. The caller runs the decision eagerly
+# meanwhile; compiled_decision looks for the package (a stat, at most every ``poll`` seconds) before each
+# decision and, once it is there, loads it and runs every later decision from it. Several processes
+# (``gymnasium.make_vec(vectorization_mode="async")``, a sweep) asking for the same package: their
+# builders take a lock on the package, the first builds, the others find the package and exit.
+_background: dict = {"poll": 0.25, "python": sys.executable}
+
+_BUILDER = r"""
+import fcntl, os, shutil, signal, sys
+job, lock_path, package = sys.argv[1], sys.argv[2], sys.argv[3]
+signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # killed: still remove the temp directory
+try:
+    with open(lock_path, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another process's build of this package first
+        if os.path.exists(package):
+            sys.exit(0)
+        from swarm_env.sim.compilation import _build_from_job
+        sys.exit(_build_from_job(job))
+finally:
+    shutil.rmtree(job, ignore_errors=True)  # the job and the build's temp directory
+"""
+
+
+def background_builds_enabled() -> bool:
+    """Whether a compiled decision with no package in the cache runs eagerly while its package is built in
+    the background (the default), rather than waiting for the build (the environment variable
+    ``SWARM_COMPILE_WAIT=1``: compiled from the first decision, after the build)."""
+    return os.environ.get("SWARM_COMPILE_WAIT", "") in ("", "0")
+
+
+def wait_for_packages(timeout: float | None = None) -> bool:
+    """Wait until this process's background builds have ended (built or failed); the next decision of
+    each configuration then runs from its package. True when none is left running after ``timeout``
+    seconds (None: no limit)."""
+    end = None if timeout is None else time.monotonic() + timeout
+    for build in list(_decisions["builds"].values()):
+        if build.owner != os.getpid() or build.proc is None:
+            continue
+        try:
+            build.proc.wait(None if end is None else max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            return False
+        build.next_poll = 0.0
+    return True
+
+
+def _encode(v: Any) -> Any:
+    """A value of a decision's description as JSON: None, bool, int, str, float (exactly, as hex),
+    tuples, torch dtypes and devices, and dataclasses of this package (by class name and fields)."""
+    if v is None or isinstance(v, (bool, int, str)):
+        return v
+    if isinstance(v, float):
+        return {"float": v.hex()}
+    if isinstance(v, torch.dtype):
+        return {"dtype": str(v).removeprefix("torch.")}
+    if isinstance(v, torch.device):
+        return {"device": str(v)}
+    if isinstance(v, tuple):
+        return {"tuple": [_encode(x) for x in v]}
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        cls = type(v)
+        return {"dataclass": f"{cls.__module__}:{cls.__qualname__}",
+                "fields": {f.name: _encode(getattr(v, f.name)) for f in dataclasses.fields(v) if f.init}}
+    raise TypeError(f"cannot describe a {type(v).__name__} to a builder process")
+
+
+def _resolve(name: str) -> Any:
+    """``module:qualname`` of this package (nothing else is imported)."""
+    module, _, qualname = name.partition(":")
+    if module != "swarm_env" and not module.startswith("swarm_env."):
+        raise ValueError(f"{name}: only names of swarm_env are resolved")
+    obj: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _decode(v: Any) -> Any:
+    if not isinstance(v, dict):
+        return [_decode(x) for x in v] if isinstance(v, list) else v
+    if "float" in v:
+        return float.fromhex(v["float"])
+    if "dtype" in v:
+        dtype = getattr(torch, v["dtype"])
+        if not isinstance(dtype, torch.dtype):
+            raise ValueError(f"not a torch dtype: {v['dtype']!r}")
+        return dtype
+    if "device" in v:
+        return torch.device(v["device"])
+    if "tuple" in v:
+        return tuple(_decode(x) for x in v["tuple"])
+    cls = _resolve(v["dataclass"])
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise ValueError(f"{v['dataclass']} is not a dataclass")
+    return cls(**{k: _decode(x) for k, x in v["fields"].items()})
+
+
+def _decode_spec(fields: dict) -> DecisionSpec:
+    return DecisionSpec(**{k: _decode(v) for k, v in fields.items()})
+
+
+def _describe_job(spec: DecisionSpec, make: Callable) -> dict | None:
+    """What a builder process needs to build ``spec``'s package (JSON), or None where ``make`` or the
+    spec cannot be described exactly: ``make`` must be a ``functools.partial`` of a function of this
+    package, and every value must come back equal (and with the same repr) from its description."""
+    if not isinstance(make, functools.partial) or make.keywords:
+        return None
+    func = make.func
+    name = f"{getattr(func, '__module__', '')}:{getattr(func, '__qualname__', '')}"
+    try:
+        if _resolve(name) is not func:
+            return None
+        fields = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}
+        job = {"spec": {k: _encode(v) for k, v in fields.items()}, "make": name, "make_args": _encode(tuple(make.args))}
+        back = json.loads(json.dumps(job))
+        spec_back, args_back = _decode_spec(back["spec"]), _decode(back["make_args"])
+    except Exception:  # an object with no exact description: the build in this process
+        return None
+    if spec_back != spec or repr(spec_back) != repr(spec) or args_back != tuple(make.args) \
+            or repr(args_back) != repr(tuple(make.args)):
+        return None
+    return job
+
+
+def _what(spec: DecisionSpec) -> str:
+    view = getattr(spec.readout, "view", None)
+    return spec.describe() + (f", {view} view" if isinstance(view, str) else "")
+
+
+class _Build:
+    """One background build of this process: its builder process and the package it will write."""
+
+    def __init__(self, spec: DecisionSpec, path: Path, proc: subprocess.Popen | None, job_dir: Path,
+                 log_path: Path) -> None:
+        self.spec, self.path, self.proc, self.job_dir, self.log_path = spec, path, proc, job_dir, log_path
+        self.owner = os.getpid()
+        self.started = time.monotonic()
+        self.next_poll = 0.0
+
+    def poll(self, args: Sequence[torch.Tensor]) -> AotRunner | None:
+        """The loaded package when it is there (then the build is over); None while it is being built
+        (looked for at most every ``poll`` seconds) or when the build failed (then the spec runs
+        eagerly for the rest of the process, after one notice)."""
+        now = time.monotonic()
+        if now < self.next_poll:
+            return None
+        self.next_poll = now + _background["poll"]
+        ended = self.proc is None or self.proc.poll() is not None  # before the package: no race with its write
+        if self.path.exists():
+            runner = load_aot_package(self.path, args)
+            if runner is not None:
+                self._finish()
+                log.info("swarm_env: %s now runs compiled (package built in the background in %.0f s)",
+                         _what(self.spec), time.monotonic() - self.started)
+                return runner
+            return self._fail("the package it wrote could not be loaded")
+        if ended:
+            return self._fail(self._log_tail() or f"the builder exited with status {self.proc.returncode}")
+        return None
+
+    def _log_tail(self) -> str:
+        try:
+            lines = [ln for ln in self.log_path.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1][:300] if lines else ""
+
+    def _finish(self) -> None:
+        shutil.rmtree(self.job_dir, ignore_errors=True)  # (the builder removes it; here if it was killed)
+        with contextlib.suppress(OSError):
+            self.log_path.unlink()
+        _decisions["builds"].pop(self.spec, None)
+
+    def _fail(self, why: str) -> None:
+        log.warning("swarm_env: the background build of %s failed (%s); it runs eagerly in "
+                    "this process (the same results to float rounding, slower). `swarm warmup` builds it in the "
+                    "foreground and shows the whole error.", _what(self.spec), why)
+        self._finish()
+        _decisions["eager"].add(self.spec)
+        return None
+
+
+def _start_background_build(spec: DecisionSpec, path: Path, args: Sequence[torch.Tensor], make: Callable) -> bool:
+    """Start the builder process of ``spec``'s package (see the section's comment); False where it cannot
+    be described to another process (the caller builds it here instead)."""
+    job = _describe_job(spec, make)
+    if job is None:
+        return False
+    try:
+        path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if not private_dir(path.parent):
+            return False
+        job_dir = Path(tempfile.mkdtemp(prefix="swarm_env-aot-"))  # private (0700): the job, then the build's temp
+        torch.save([a.detach().contiguous().clone() for a in args], job_dir / "args.pt")
+        job["path"] = str(path)
+        (job_dir / "job.json").write_text(json.dumps(job))
+        log_path = path.with_name(f".{path.stem}.{os.getpid()}.log")
+        root = str(Path(__file__).resolve().parents[2])  # the folder holding this swarm_env
+        env = {**os.environ, "TMPDIR": str(job_dir), "PYTHONPATH": os.pathsep.join(
+            [root, *([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])])}
+        env.pop("SWARM_NO_COMPILE", None)
+        with open(log_path, "wb") as out:
+            proc = subprocess.Popen([_background["python"], "-c", _BUILDER, str(job_dir), str(path) + ".lock", str(path)],
+                                    stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=env,
+                                    cwd=str(job_dir), start_new_session=True)
+    except (OSError, TypeError, RuntimeError) as exc:
+        _aot_notice("starting the background build failed", exc)
+        return False
+    _decisions["builds"][spec] = _Build(spec, path, proc, job_dir, log_path)
+    log.warning(
+        "swarm_env: stepping eagerly; compiling %s in the background (process %d; once per configuration, "
+        "minutes on CPU; the package is cached in %s for later processes). This environment switches to it when "
+        "it is ready (the same results to float rounding). `swarm warmup` builds packages ahead; "
+        "SWARM_COMPILE_WAIT=1 waits for the build instead; compile=False stays eager.",
+        _what(spec), proc.pid, path.parent)
+    return True
+
+
+def _build_from_job(job_dir: str) -> int:
+    """The builder process (:data:`_BUILDER`): build the package the job describes; the exit status
+    (0: built and checked against the eager function) and the log say how it went."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(10)  # the stepping process first
+    torch.set_num_threads(1)
+    job = json.loads((Path(job_dir) / "job.json").read_text())
+    spec = _decode_spec(job["spec"])
+    path = _package_path(spec)
+    if path is None or str(path) != job["path"]:
+        print(f"the key of this build ({path}) is not the one asked for ({job['path']}): swarm_env's sources, "
+              "torch or the cache folder differ between the two processes", flush=True)
+        return 3
+    missing = missing_compiler(spec.device)
+    if missing is not None:
+        print(missing, flush=True)
+        return 4
+    make = functools.partial(_resolve(job["make"]), *_decode(job["make_args"]))
+    args = torch.load(Path(job_dir) / "args.pt", weights_only=True)
+    fn = _own_code(make(), spec)
+    t0 = time.perf_counter()
+    with cache_scope():
+        build_aot_package(fn, args, path)
+    runner = load_aot_package(path, args)
+    if runner is None:
+        print(f"the package {path} could not be loaded after its build", flush=True)
+        return 5
+    with torch.no_grad():
+        got, want = runner(*args), fn(*args)
+    bad = _mismatch(got, want)
+    if bad:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        print(f"the built package disagrees with the eager decision ({bad}); removed", flush=True)
+        return 6
+    print(f"built {path} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return 0
+
+
+def _mismatch(got: Sequence[torch.Tensor], want: Sequence[torch.Tensor], rtol: float = 1e-4) -> str | None:
+    """Where the package's outputs differ from the eager function's beyond float rounding (float outputs
+    within ``rtol`` of each output's scale, everything else exactly), or None."""
+    if len(got) != len(want):
+        return f"{len(got)} outputs, {len(want)} expected"
+    for i, (g, w) in enumerate(zip(got, want)):
+        if g.shape != w.shape or g.dtype != w.dtype:
+            return f"output {i}: {tuple(g.shape)} {g.dtype}, expected {tuple(w.shape)} {w.dtype}"
+        if not w.is_floating_point():
+            if not torch.equal(g, w):
+                return f"output {i} differs"
+            continue
+        fin = torch.isfinite(w)
+        if not torch.equal(fin, torch.isfinite(g)) or not torch.equal(g[~fin], w[~fin]):
+            return f"output {i}: non-finite entries differ"
+        if fin.any():
+            scale = float(w[fin].abs().max().clamp(min=1.0))
+            err = float((g[fin] - w[fin]).abs().max())
+            if err > rtol * scale:
+                return f"output {i}: max difference {err:.3g} at scale {scale:.3g}"
+    return None

@@ -27,6 +27,7 @@ Readings of MODEL.md taken here (also in the README):
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import fields
@@ -440,7 +441,7 @@ class Simulator:
         tensors = (*(getattr(st, f) for f in physics.STATE_FIELDS), *(getattr(ev, f) for f in physics.EVAL_FIELDS))
         grad = torch.is_grad_enabled() and any(t.requires_grad for t in (u, *tensors))
         out = compilation.compiled_decision(self._decision_spec(n, readout, grad), (u, self._keys, self._episode, *tensors),
-                                            lambda: physics.decision_function(self.params, self.mode, n, readout))
+                                            functools.partial(physics.decision_function, self.params, self.mode, n, readout))
         if out is None:
             return None
         k, e = len(physics.STATE_FIELDS), len(physics.STATE_FIELDS) + len(physics.EVAL_FIELDS)

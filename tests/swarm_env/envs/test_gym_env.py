@@ -105,3 +105,23 @@ def test_render_rgb_array():
     g.reset(seed=0)
     f = g.render()
     assert f.shape[2] == 3 and f.dtype == np.uint8
+
+
+def test_the_id_is_found_without_importing_swarm_env_first():
+    """Gymnasium 1.x has no plugin entry points; its ``module:id`` form imports the module: a client that
+    only calls ``gymnasium.make(env_id)`` (CleanRL's ``--env-id``) needs no ``import swarm_env``."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, json, gymnasium as gym\n"
+            "assert 'swarm_env' not in sys.modules\n"
+            "env = gym.make('swarm_env:swarm_env/HVUDefense-v0', t_final=1.0)\n"
+            "obs, _ = env.reset(seed=0)\n"
+            "print(json.dumps([type(env.unwrapped).__name__, list(obs.shape)]))\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False,
+                         env={**os.environ, "SWARM_NO_COMPILE": "1"})
+    assert run.returncode == 0, run.stderr[-2000:]
+    name, shape = json.loads(run.stdout.splitlines()[-1])
+    assert name == "HVUDefenseGymEnv" and shape == list(HVUDefenseGymEnv(t_final=1.0).observation_space.shape)

@@ -6,10 +6,16 @@ that cannot be built) is tested with stand-ins for torch.compile and with packag
 real check in the default run: a second process loads the package of the key that test_step_many.py
 compiles (no Dynamo) and reproduces this process's compiled episode exactly; building a package from
 an empty cache is the slow test.
+
+The first compiled decision of a configuration with no package never waits for the build: it runs
+eagerly while a background process builds the package (the tests here wait, SWARM_COMPILE_WAIT=1
+from the ``compile_enabled`` fixture, except those of the background build, with a stand-in builder;
+a real background build from an empty cache is a slow test).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -281,7 +287,7 @@ def test_compiled_decision_sees_the_same_strides_every_call(monkeypatch, no_pack
 _CHILD = r"""
 import json, sys
 import numpy as np, torch
-torch.set_num_threads(1)  # as in the suite (conftest): the thread count is part of the package key
+torch.set_num_threads(2)  # not the suite's 1 (conftest): one package serves every thread count
 from swarm_env.sim import compilation
 from swarm_env.envs.hvu_defense_v0 import parallel_env
 env = parallel_env(mode=sys.argv[1], action_repeat=int(sys.argv[2]), **json.loads(sys.argv[3]))
@@ -363,9 +369,11 @@ def test_package_key_covers_what_the_compiled_code_depends_on(monkeypatch, tmp_p
     src.write_text("a = 2\n")
     assert compilation.aot_package_path("decision", [src]) not in (with_src, base)
     threads = torch.get_num_threads()
-    torch.set_num_threads(threads + 1)
     try:
-        assert compilation.aot_package_path("decision") != base  # inductor fixes OpenMP's thread count
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            # packages are built for one thread (build_aot_package): one package for every thread count
+            assert compilation.aot_package_path("decision") == base
     finally:
         torch.set_num_threads(threads)
     with monkeypatch.context() as m:
@@ -469,3 +477,231 @@ def test_no_package_is_stored_from_sources_edited_since_import(monkeypatch, empt
     with pytest.raises(RuntimeError, match="changed on disk"):
         compilation.build_aot_package(lambda x: (x + 1,), [torch.zeros(2)], path)
     assert not path.exists() and list(path.parent.iterdir()) == []
+
+
+# -- background builds -------------------------------------------------------------------------------
+@pytest.fixture
+def background(monkeypatch, tmp_path):
+    """Background builds on (SWARM_COMPILE_WAIT removed), the temp directory a fresh folder (to see
+    what is left in it) and the packages in an empty cache."""
+    monkeypatch.delenv("SWARM_COMPILE_WAIT", raising=False)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr("tempfile.tempdir", str(tmp))
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    monkeypatch.setitem(compilation._background, "poll", 0.0)
+    return tmp
+
+
+# a stand-in builder: the job's arguments as the real one; writes a marker as "the package" after a moment
+_FAKE_BUILDER = r"""
+import os, shutil, sys, time
+job, lock, package = sys.argv[1:4]
+try:
+    assert os.environ["TMPDIR"] == job and os.path.isfile(os.path.join(job, "job.json"))
+    time.sleep(float(os.environ.get("FAKE_BUILD_SECONDS", "0.3")))
+    if os.environ.get("FAKE_BUILD_FAIL"):
+        print("the compiler exploded (simulated)")
+        sys.exit(1)
+    with open(package + ".part", "wb") as f:
+        f.write(b"fake package")
+    os.chmod(package + ".part", 0o600)
+    os.replace(package + ".part", package)
+finally:
+    shutil.rmtree(job, ignore_errors=True)
+"""
+
+
+def _fake_loader(calls: list):
+    """A stand-in for load_aot_package: the marker file "loads" as the pure decision function (eager math)."""
+    real = compilation.load_aot_package
+
+    def load(path, args):
+        if not path.exists() or path.read_bytes() != b"fake package":
+            return real(path, args)
+
+        class Loader:
+            def run(self, a):
+                calls.append(path.name)
+                return list(_fake_loader.fn[path](*a))
+
+        return compilation.AotRunner(Loader(), compilation.AotRunner.signature_of(args))
+
+    return load
+
+
+_fake_loader.fn = {}
+
+
+def _install_fake_builds(monkeypatch, calls: list) -> None:
+    monkeypatch.setattr(compilation, "_BUILDER", _FAKE_BUILDER)
+    monkeypatch.setattr(compilation, "load_aot_package", _fake_loader(calls))
+    real_start = compilation._start_background_build
+
+    def start(spec, path, args, make):  # remember the pure function of the package the stand-in "builds"
+        _fake_loader.fn[path] = make()
+        return real_start(spec, path, args, make)
+
+    monkeypatch.setattr(compilation, "_start_background_build", start)
+
+
+def test_the_default_env_steps_eagerly_at_once_and_switches_when_the_package_is_built(monkeypatch, background,
+                                                                                      caplog):
+    """No package: the first decision runs eagerly at once (no build in this process, no torch.compile), one
+    notice, a builder process started; once it has written the package the next decision runs from it,
+    and the episode agrees with the eager one. The builder's temp directory is gone afterwards."""
+    calls: list = []
+    _install_fake_builds(monkeypatch, calls)
+
+    def never(*args, **kwargs):
+        raise AssertionError("nothing may be built or compiled in the stepping process")
+
+    monkeypatch.setattr(torch, "compile", never)
+    monkeypatch.setattr(compilation, "build_aot_package", never)
+    monkeypatch.setenv("FAKE_BUILD_SECONDS", "1.0")
+    ref = _episode(compile=False, mode="P2")
+    env = parallel_env(mode="P2", action_repeat=N_SUB, **HOT)
+    obs, _ = env.reset(seed=9)
+    rng = np.random.default_rng(0)
+    got = [obs]
+    with caplog.at_level(logging.WARNING, logger="swarm_env"):
+        t0 = time.perf_counter()
+        got.append(env.step({a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents}))
+        first = time.perf_counter() - t0
+        assert not calls and len(compilation._decisions["builds"]) == 1  # eager, a build running
+        assert first < 5.0  # an eager decision and a process start, whatever the load (about 0.05 s)
+        assert compilation.wait_for_packages(timeout=60)
+        while env.agents:
+            got.append(env.step({a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents}))
+    assert calls and compilation._decisions["switched"] == 1 and not compilation._decisions["builds"]
+    assert len(calls) == len(got) - 2  # every decision after the first from the package
+    notices = [r.getMessage() for r in caplog.records if "background" in r.getMessage()]
+    assert len(notices) == 1 and "stepping eagerly" in notices[0] and "swarm warmup" in notices[0], notices
+    _assert_close_episodes(ref, got, tol=1e-4)
+    assert list(background.iterdir()) == []  # the builder's private temp directory removed
+    aot = Path(os.environ["TORCHINDUCTOR_CACHE_DIR"]) / "aot"
+    assert [p.name for p in aot.glob("*.log")] == [], "the build's log is removed once it is used"
+
+
+def test_every_face_says_once_per_configuration_what_it_is_doing(monkeypatch, background, caplog):
+    calls: list = []
+    _install_fake_builds(monkeypatch, calls)
+    monkeypatch.setenv("FAKE_BUILD_SECONDS", "30")  # still building while the test runs
+    with caplog.at_level(logging.WARNING, logger="swarm_env"):
+        for make_env in (lambda: parallel_env(mode="P2", **HOT), lambda: parallel_env(mode="P2", **HOT),
+                         lambda: gym.make(ENV_ID, mode="P2", **HOT)):
+            env = make_env()
+            env.reset(seed=0)
+            if isinstance(env, gym.Env):
+                env.step(np.zeros(env.action_space.shape, np.float32))
+            else:
+                env.step({a: np.zeros(3, np.float32) for a in env.agents})
+        aec = __import__("swarm_env.envs.hvu_defense_v0", fromlist=["env"]).env(mode="P1", **HOT)
+        aec.reset(seed=0)
+        for _ in aec.agents[:]:
+            aec.step(np.zeros(3, np.float32))
+    notices = [r.getMessage() for r in caplog.records if "stepping eagerly" in r.getMessage()]
+    # the ParallelEnv (the second one of the same configuration says nothing), the Gymnasium env, the AEC view
+    assert len(notices) == 3, notices
+    assert "defenders view" in notices[0] and "global view" in notices[1] and "P1" in notices[2]
+    assert not calls
+    for build in compilation._decisions["builds"].values():  # the stand-ins are not waited for
+        build.proc.kill()
+        build.proc.wait()
+
+
+def test_a_failed_background_build_leaves_the_env_eager_with_one_notice(monkeypatch, background, caplog):
+    calls: list = []
+    _install_fake_builds(monkeypatch, calls)
+    monkeypatch.setenv("FAKE_BUILD_FAIL", "1")
+    monkeypatch.setenv("FAKE_BUILD_SECONDS", "0")
+    ref = _episode(compile=False, mode="P0")
+    with caplog.at_level(logging.WARNING, logger="swarm_env"):
+        got = _episode(mode="P0")
+        assert compilation.wait_for_packages(timeout=60)
+        got2 = _episode(mode="P0")  # the same configuration: eager, nothing started again
+    _assert_same(ref, got)  # all eager: bit for bit
+    _assert_same(ref, got2)
+    fails = [r.getMessage() for r in caplog.records if "background build of" in r.getMessage()]
+    assert len(fails) == 1 and "the compiler exploded (simulated)" in fails[0], fails
+    assert len(compilation._decisions["eager"]) == 1 and not compilation._decisions["builds"] and not calls
+    assert list(background.iterdir()) == []
+
+
+def test_the_job_describes_the_decision_exactly(empty_cache):
+    from swarm_env.envs.episode import EngagementCore, make_config
+    from swarm_env.sim import physics
+
+    core = EngagementCore(make_config(mode="P3", action_repeat=N_SUB, shaping_attackers=0.1, **HOT), seed=0)
+    readout = core.readout("global")
+    spec = core.sim._decision_spec(N_SUB, readout)
+    make = functools.partial(physics.decision_function, core.sim.params, core.sim.mode, N_SUB, readout)
+    job = json.loads(json.dumps(compilation._describe_job(spec, make)))
+    back = compilation._decode_spec(job["spec"])
+    assert back == spec and repr(back) == repr(spec) and compilation._package_path(back) == compilation._package_path(spec)
+    assert compilation._resolve(job["make"]) is physics.decision_function
+    assert compilation._describe_job(spec, lambda: make()) is None  # not describable: built in this process
+    with pytest.raises(ValueError, match="only names of swarm_env"):
+        compilation._resolve("os:system")
+
+
+def test_an_in_process_build_leaves_nothing_in_the_temp_directory(monkeypatch, tmp_path, empty_cache):
+    """AOTInductor leaves an ``aotinductor_*`` folder in the temp directory per build: the build runs in a
+    private temp directory, deleted afterwards, and the kernels are built for one thread."""
+    import torch._inductor
+    import torch._inductor.config as inductor_config
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr("tempfile.tempdir", str(tmp))
+    seen = {}
+
+    def fake_aoti(ep, package_path):
+        import tempfile
+
+        seen["threads"] = inductor_config.cpp.threads
+        seen["tmpdir"] = os.environ["TMPDIR"]
+        left = Path(tempfile.mkdtemp(prefix="aotinductor_"))
+        (left / "model.so").write_bytes(b"x" * 1000)
+        Path(package_path).write_bytes(b"package")
+        return package_path
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_aoti)
+    path = empty_cache / "aot" / "decision-x.pt2"
+    compilation.build_aot_package(lambda x: (x + 1,), [torch.zeros(2)], path)
+    assert path.read_bytes() == b"package" and seen["threads"] == 1
+    assert Path(seen["tmpdir"]).parent == tmp and list(tmp.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_a_real_background_build_from_an_empty_cache(tmp_path):
+    """A fresh process, an empty cache: the first step runs eagerly without importing inductor, a
+    builder process builds the package, the env switches to it; no temp folder is left."""
+    code = r"""
+import json, sys, time
+import numpy as np, torch
+torch.set_num_threads(1)
+from swarm_env.envs.hvu_defense_v0 import parallel_env
+from swarm_env.sim import compilation
+env = parallel_env(mode="P2", action_repeat=3, **json.loads(sys.argv[1]))
+env.reset(seed=0)
+act = {a: np.zeros(3, np.float32) for a in env.agents}
+t0 = time.perf_counter(); env.step(act); first = time.perf_counter() - t0
+inductor = "torch._inductor" in sys.modules
+assert compilation.wait_for_packages(timeout=900)
+env.step(act)
+print(json.dumps({"first": first, "inductor": inductor, "switched": compilation._decisions["switched"],
+                  "eager": len(compilation._decisions["eager"])}))
+"""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("SWARM_NO_COMPILE", "SWARM_COMPILE_WAIT")}
+    env.update(TMPDIR=str(tmp), TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "inductor"))
+    run = subprocess.run([sys.executable, "-c", code, json.dumps({**HOT, "t_final": 30.0})], env=env,
+                         capture_output=True, text=True, timeout=1200, check=False)
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = json.loads(run.stdout.splitlines()[-1])
+    assert not out["inductor"] and out["switched"] == 1 and out["eager"] == 0, out
+    assert "stepping eagerly" in run.stderr
+    assert [p.name for p in tmp.iterdir() if not p.name.startswith("torchinductor_")] == []
+    assert len(list((tmp_path / "inductor" / "aot").glob("decision-*.pt2"))) == 1
