@@ -33,11 +33,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+# the compiled rows measure the compiled decision from their first step: the build waits in this process
+# (by default an environment steps eagerly while its package is built in the background)
+os.environ.setdefault("SWARM_COMPILE_WAIT", "1")
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:

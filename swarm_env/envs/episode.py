@@ -119,10 +119,11 @@ def make_config(
             as one ``torch.compile``'d function (:meth:`Simulator.decide` with
             ``compiled=True``): several times faster per decision at small batches, the same
             results to float rounding. None (the default) means True unless the environment
-            variable ``SWARM_NO_COMPILE`` is set; False runs eagerly. The first decision of a
-            configuration compiles, lazily at the first ``step`` (about a minute on a 2-core CPU
-            the first time, with one logged notice; seconds once torch's on-disk cache holds it,
-            :func:`swarm_env.sim.compilation.compile_cache_dir`). A short last decision (t_final not a
+            variable ``SWARM_NO_COMPILE`` is set; False runs eagerly. The first ``step`` never waits
+            for the compiler: the configuration's package is loaded from the cache
+            (:func:`swarm_env.sim.compilation.compile_cache_dir`) or, the first time, built in a
+            background process while the decisions run eagerly, with one logged notice
+            (``swarm warmup`` builds them ahead; ``SWARM_COMPILE_WAIT=1`` waits). A short last decision (t_final not a
             multiple of ``action_repeat``) runs eagerly rather than compiling a second function.
             Falls back to eager with one warning when compilation fails or no C++ compiler is
             found (or, for an explicit True, when ``SWARM_NO_COMPILE`` is set).

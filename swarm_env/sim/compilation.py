@@ -587,13 +587,21 @@ _BUILDER = r"""
 import fcntl, os, shutil, signal, sys
 job, lock_path, package = sys.argv[1], sys.argv[2], sys.argv[3]
 signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # killed: still remove the temp directory
+status = 1
 try:
     with open(lock_path, "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # another process's build of this package first
         if os.path.exists(package):
-            sys.exit(0)
-        from swarm_env.sim.compilation import _build_from_job
-        sys.exit(_build_from_job(job))
+            status = 0
+        else:
+            from swarm_env.sim.compilation import _build_from_job
+            status = _build_from_job(job)
+        if status == 0:  # the package is there: whoever takes the lock later finds it (no lock file kept)
+            try:
+                os.unlink(lock_path)
+            except OSError:
+                pass
+    sys.exit(status)
 finally:
     shutil.rmtree(job, ignore_errors=True)  # the job and the build's temp directory
 """
@@ -758,6 +766,15 @@ class _Build:
         return None
 
 
+def _site_dirs() -> set[str]:
+    import site
+
+    dirs = set(getattr(site, "getsitepackages", list)())
+    with contextlib.suppress(Exception):
+        dirs.add(site.getusersitepackages())
+    return {str(Path(d).resolve()) for d in dirs}
+
+
 def _start_background_build(spec: DecisionSpec, path: Path, args: Sequence[torch.Tensor], make: Callable) -> bool:
     """Start the builder process of ``spec``'s package (see the section's comment); False where it cannot
     be described to another process (the caller builds it here instead)."""
@@ -773,10 +790,11 @@ def _start_background_build(spec: DecisionSpec, path: Path, args: Sequence[torch
         job["path"] = str(path)
         (job_dir / "job.json").write_text(json.dumps(job))
         log_path = path.with_name(f".{path.stem}.{os.getpid()}.log")
-        root = str(Path(__file__).resolve().parents[2])  # the folder holding this swarm_env
-        env = {**os.environ, "TMPDIR": str(job_dir), "PYTHONPATH": os.pathsep.join(
-            [root, *([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])])}
+        env = {**os.environ, "TMPDIR": str(job_dir)}
         env.pop("SWARM_NO_COMPILE", None)
+        root = str(Path(__file__).resolve().parents[2])  # the folder holding this swarm_env
+        if root not in _site_dirs():  # a checkout (the builder runs elsewhere): it must import this one
+            env["PYTHONPATH"] = os.pathsep.join([root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
         with open(log_path, "wb") as out:
             proc = subprocess.Popen([_background["python"], "-c", _BUILDER, str(job_dir), str(path) + ".lock", str(path)],
                                     stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=env,

@@ -74,3 +74,11 @@ def test_an_env_after_warmup_runs_compiled_from_its_first_decision(fake_builds, 
 def test_warmup_refuses_a_compile_option(capsys):
     assert main(["warmup", "--env", "compile=false"]) != 0
     assert "--env compile=" in capsys.readouterr().err
+
+
+def test_warmup_names_a_bad_option(capsys):
+    assert main(["warmup", "--env", "frameskip=2"]) != 0
+    err = capsys.readouterr().err
+    assert "--env" in err and "frameskip" in err
+    assert main(["warmup", "--set", "t_finall=2"]) != 0
+    assert "t_finall" in capsys.readouterr().err

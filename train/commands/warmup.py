@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import argparse
 
-from ._args import MODES, add_set, parse_set, stderr_line
+from ._args import MODES, add_set, load_scenario_set, parse_set, stderr_line
 
 NAME = "warmup"
 HELP = "Build the environments' compiled decisions ahead (once per configuration; later processes load them)."
@@ -71,13 +71,16 @@ def run(args: argparse.Namespace) -> int:
     env_options = parse_set(args.env_options)
     if "compile" in env_options:
         raise ValueError("--env compile=...: warmup builds the compiled decision; leave compile out")
-    overrides = parse_set(args.overrides)
     where = compilation.compile_cache_dir() / "aot"
     stderr_line(f"warmup: packages in {where}")
     failed = 0
     for scenario, mode, face in _configurations(args):
-        kwargs = {**env_options, **overrides, "scenario": scenario, "mode": mode, "compile": True}
-        env = parallel_env(**kwargs) if face == "parallel" else HVUDefenseGymEnv(**kwargs)
+        sc, _ = load_scenario_set(scenario, args.overrides, **({"mode": mode} if mode else {}))
+        kwargs = {**env_options, "scenario": sc, "compile": True}
+        try:
+            env = parallel_env(**kwargs) if face == "parallel" else HVUDefenseGymEnv(**kwargs)
+        except TypeError as exc:  # an unknown --env option (named, with the known ones)
+            raise ValueError(f"--env: {exc}") from None
         label = f"{env.scenario.name} {env.scenario.mode} ({FACES[face][1]})"
         core = env._core
         spec = env.simulator._decision_spec(env.config.action_repeat, core.readout("defenders" if face == "parallel"

@@ -705,3 +705,22 @@ print(json.dumps({"first": first, "inductor": inductor, "switched": compilation.
     assert "stepping eagerly" in run.stderr
     assert [p.name for p in tmp.iterdir() if not p.name.startswith("torchinductor_")] == []
     assert len(list((tmp_path / "inductor" / "aot").glob("decision-*.pt2"))) == 1
+
+
+def test_the_builder_waits_for_another_builder_of_the_same_package_and_then_finds_it(tmp_path):
+    """The real builder's lock: while another process builds the package (holds its lock), a second
+    builder waits; when the package is there it exits at once (nothing imported, nothing built), and
+    removes its job folder and the lock file."""
+    import fcntl
+
+    job, package = tmp_path / "job", tmp_path / "decision-x.pt2"
+    job.mkdir()
+    lock_path = str(package) + ".lock"
+    with open(lock_path, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # "another builder"
+        proc = subprocess.Popen([sys.executable, "-c", compilation._BUILDER, str(job), lock_path, str(package)])
+        time.sleep(0.5)
+        assert proc.poll() is None  # waiting for the lock
+        package.write_bytes(b"built by the other")
+    assert proc.wait(timeout=60) == 0
+    assert not job.exists() and not os.path.exists(lock_path) and package.read_bytes() == b"built by the other"
