@@ -321,13 +321,20 @@ def _private_temp_dir() -> Iterator[Path]:
         shutil.rmtree(path, ignore_errors=True)
 
 
+# one thread (see aot_package_path); no precompiled headers: inductor keeps them (some 280 MB) in
+# <temp dir>/torchinductor_<user>, a folder fixed when its code cache is imported, whatever the temp
+# directory of the build (so a build leaves nothing behind; each build compiles the headers it includes)
+_BUILD_OPTIONS = {"cpp.threads": 1, "cpp_cache_precompile_headers": False}
+
+
 def build_aot_package(fn: Callable[..., tuple[torch.Tensor, ...]], args: Sequence[torch.Tensor], path: Path) -> None:
     """Export ``fn`` (a pure function of tensors, traced at ``args``' shapes) and compile it into the
     package ``path`` (written atomically; the directory is created private). Raises on any failure.
 
     The kernels are built for one thread (inductor's ``cpp.threads = 1``: no OpenMP region, whatever
     torch's thread count), so the package is valid and the same for every thread count; the build
-    runs in a private temp directory that is deleted afterwards.
+    runs in a private temp directory that is deleted afterwards, without precompiled headers (which
+    inductor would keep in the temp directory).
     """
     import torch._inductor
     import torch._inductor.config as inductor_config
@@ -343,7 +350,7 @@ def build_aot_package(fn: Callable[..., tuple[torch.Tensor, ...]], args: Sequenc
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.{uuid.uuid4().hex[:8]}.pt2")
     try:
         with (warnings.catch_warnings(), torch.no_grad(), _private_temp_dir(),
-              inductor_config.patch({"cpp.threads": 1})):
+              inductor_config.patch(_BUILD_OPTIONS)):
             warnings.simplefilter("ignore")  # torch's own deprecation notices while exporting
             ep = torch.export.export(Decision(), tuple(args), strict=False)
             torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp))

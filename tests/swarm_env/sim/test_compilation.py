@@ -660,6 +660,7 @@ def test_an_in_process_build_leaves_nothing_in_the_temp_directory(monkeypatch, t
         import tempfile
 
         seen["threads"] = inductor_config.cpp.threads
+        seen["pch"] = inductor_config.cpp_cache_precompile_headers
         seen["tmpdir"] = os.environ["TMPDIR"]
         left = Path(tempfile.mkdtemp(prefix="aotinductor_"))
         (left / "model.so").write_bytes(b"x" * 1000)
@@ -669,7 +670,7 @@ def test_an_in_process_build_leaves_nothing_in_the_temp_directory(monkeypatch, t
     monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_aoti)
     path = empty_cache / "aot" / "decision-x.pt2"
     compilation.build_aot_package(lambda x: (x + 1,), [torch.zeros(2)], path)
-    assert path.read_bytes() == b"package" and seen["threads"] == 1
+    assert path.read_bytes() == b"package" and seen["threads"] == 1 and seen["pch"] is False
     assert Path(seen["tmpdir"]).parent == tmp and list(tmp.iterdir()) == []
 
 
@@ -703,7 +704,7 @@ print(json.dumps({"first": first, "inductor": inductor, "switched": compilation.
     out = json.loads(run.stdout.splitlines()[-1])
     assert not out["inductor"] and out["switched"] == 1 and out["eager"] == 0, out
     assert "stepping eagerly" in run.stderr
-    assert [p.name for p in tmp.iterdir() if not p.name.startswith("torchinductor_")] == []
+    assert list(tmp.iterdir()) == []
     assert len(list((tmp_path / "inductor" / "aot").glob("decision-*.pt2"))) == 1
 
 
