@@ -13,5 +13,5 @@ CONFIGS = ["swarm_env.configs", *(f"swarm_env.configs.{p}" for p in find_namespa
 setup(
     packages=[*find_packages(include=["swarm_env*", "agents*", "train*"]), *CONFIGS],
     package_dir={"swarm_env.configs": "configs"},
-    package_data={"swarm_env": ["py.typed"], "swarm_env.sim.kernels": ["_pairs.c", "_pairs_impl.h"], **{p: ["*.yaml"] for p in CONFIGS}},
+    package_data={"swarm_env": ["py.typed"], "swarm_env.sim.kernels": ["_pairs.c", "_pairs_impl.h", "_step.c", "_step_impl.h"], **{p: ["*.yaml"] for p in CONFIGS}},
 )

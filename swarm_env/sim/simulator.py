@@ -36,7 +36,7 @@ import torch
 from ..validation import check_ids, check_seeds
 from . import compilation, kernels, physics, rng
 from .compilation import decision_compile_seconds, reset_compiled_decisions
-from .kernels import Evaluation, NeighborLists, resolve_interaction
+from .kernels import Evaluation, NeighborLists, native_step, resolve_interaction
 from .model import LOG_ZERO, Params
 from .scenario import Scenario, load_scenario
 from .state import Rollout, SimState
@@ -331,7 +331,11 @@ class Simulator:
                 defender_vel = self._check_input("defender_vel", defender_vel, shape)
         elif u is not None:
             u = self._check_input("u", u, shape)
-        nxt, ev = self._advance(st, self._eval, u, defender_pos, defender_vel)
+        if self._native_step():  # the same step in one native call (kernels/native_step.py)
+            nxt, ev, _ = self._native_advance(st, self._eval, u=u, s_seq=None if defender_pos is None else defender_pos[None],
+                                              w_seq=None if defender_vel is None else defender_vel[None])
+        else:
+            nxt, ev = self._advance(st, self._eval, u, defender_pos, defender_vel)
         _check_finite(self, nxt)  # before it is kept: a state that overflowed is never the current one
         self._state, self._eval = nxt, ev
         return self._state
@@ -339,6 +343,19 @@ class Simulator:
     def _advance(self, st: SimState, ev: Evaluation, u, s_next, w_next) -> tuple[SimState, Evaluation]:
         return physics.advance(self.params, self.mode, st, ev, u, s_next, w_next, keys=self._keys,
                                episode=self._episode, evaluate=self._evaluate)
+
+    def _native_step(self, log_hazard: bool = False) -> bool:
+        """Whether this simulator steps through the fused native step (:mod:`.kernels.native_step`):
+        the same model as :func:`physics.advance`, n steps and their gradient per C call."""
+        st = self._state
+        if st is not None and st.hvu_pos.requires_grad:  # the HVU's position is not differentiated there
+            return False
+        return native_step.usable(self.params, self.mode, self.dtype, self.device, interaction=self.interaction,
+                                  compile_kernel=self.scenario.compile_kernel, log_hazard=log_hazard)
+
+    def _native_advance(self, st: SimState, ev: Evaluation, **kw):
+        """n steps by :func:`.kernels.native_step.advance` (keywords: n, u, s_seq, w_seq, log_hazard, record)."""
+        return native_step.advance(self.params, self.mode, st, ev, keys=self._keys, episode=self._episode, **kw)
 
     # -- many steps with a held control (one decision) ----------------------------------------
     def step_many(self, u=None, n: int = 1, *, compiled: bool | None = None) -> SimState:
@@ -423,8 +440,11 @@ class Simulator:
                 self._state, self._eval, extra = out
                 return self._state, extra
         ev, before = self._eval, st
-        for _ in range(n):
-            st, ev = self._advance(st, ev, u, None, None)
+        if self._native_step():  # the n steps in one native call (kernels/native_step.py)
+            st, ev, _ = self._native_advance(st, ev, n=n, u=u)
+        else:
+            for _ in range(n):
+                st, ev = self._advance(st, ev, u, None, None)
         self._state, self._eval = st, ev
         return st, (() if readout is None else tuple(readout(before, st)))
 
@@ -508,6 +528,9 @@ class Simulator:
         n_steps = remaining if n_steps is None else int(n_steps)
         if n_steps > remaining:
             raise ValueError(f"n_steps={n_steps} would run past t_final ({remaining} steps remain)")
+        if self._native_step(log_hazard):  # the same loop on the native step
+            return self._native_rollout(controller, traj if defender_pos is not None else None,
+                                        vel if defender_pos is not None else None, n_steps, record_positions, log_hazard)
         rec = {k: [getattr(st, k)] for k in ("hvu_q", "attacker_q", "defender_q", "hvu_log_q")}
         pos_a, pos_d = ([st.attacker_pos], [st.defender_pos]) if record_positions else (None, None)
         ev = self._eval
@@ -552,6 +575,66 @@ class Simulator:
             hvu_log_q=torch.stack(rec["hvu_log_q"]),
             attacker_pos=torch.stack(pos_a) if record_positions else None,
             defender_pos=torch.stack(pos_d) if record_positions else None,
+            final=st,
+            hvu_log_hazard=log_h0,
+            attacker_log_hazard=log_ha,
+        )
+
+    def _native_rollout(self, controller, traj: torch.Tensor | None, vel: torch.Tensor | None, n_steps: int,
+                        record_positions: bool, log_hazard: bool) -> Rollout:
+        """:meth:`rollout`'s loop on the native step (its arguments already checked there).
+
+        A prescribed trajectory is one call for all n_steps (P0 without gradient: segments that bound
+        the memory of the draws), its gradient one reverse sweep; a controller is called every step,
+        each step one native call (chained by autograd)."""
+        st = st0 = self.state
+        ev = self._eval
+        parts: list[native_step.Extras] = []
+        opts = dict(log_hazard=log_hazard, record=record_positions)
+        if traj is not None:
+            seg = n_steps
+            if self.mode == "P0" and not torch.is_grad_enabled():
+                seg = max(1, native_step.DRAWS_BUDGET // max(1, self.batch_size * (1 + self.n_attackers + self.n_defenders)))
+            for j in range(0, n_steps, seg):
+                k = min(seg, n_steps - j)
+                st, ev, ex = self._native_advance(st, ev, n=k, s_seq=traj[j + 1 : j + 1 + k].contiguous(),
+                                                  w_seq=None if vel is None else vel[j + 1 : j + 1 + k].contiguous(),
+                                                  **opts)
+                parts.append(ex)
+        else:
+            open_loop = bool(getattr(controller, "open_loop", False))
+            shape = st.defender_pos.shape
+            for _ in range(n_steps):
+                if controller is None:
+                    st, ev, ex = self._native_advance(st, ev, **opts)
+                elif open_loop:
+                    pos = self._check_input("controller positions", controller(st), shape)
+                    st, ev, ex = self._native_advance(st, ev, s_seq=pos[None], **opts)
+                else:
+                    u = self._check_input("controller output", controller(st), shape)
+                    st, ev, ex = self._native_advance(st, ev, u=u, **opts)
+                parts.append(ex)
+        self._state, self._eval = st, ev
+        _check_finite(self, st)  # once per rollout, not per step
+
+        def hist(name: str, first: torch.Tensor) -> torch.Tensor:
+            return torch.cat([first[None], *(getattr(p, name) for p in parts)])
+
+        t = st0.t[0] + self.dt * torch.arange(n_steps + 1, dtype=self.dtype, device=self.device)
+        log_h0 = log_ha = None
+        if log_hazard:  # the accumulated hazards of this rollout (from its start), in log space
+            zero = torch.full_like(st0.hvu_log_q, LOG_ZERO)
+            log_h0 = torch.logcumsumexp(hist("hvu_log_hazard", zero), 0)
+            log_ha = (torch.logsumexp(torch.cat([p.attacker_log_hazard for p in parts]), 0) if parts
+                      else torch.full_like(st.attacker_q, LOG_ZERO))
+        return Rollout(
+            t=t,
+            hvu_q=hist("hvu_q", st0.hvu_q),
+            attacker_q=hist("attacker_q", st0.attacker_q),
+            defender_q=hist("defender_q", st0.defender_q),
+            hvu_log_q=hist("hvu_log_q", st0.hvu_log_q),
+            attacker_pos=hist("attacker_pos", st0.attacker_pos) if record_positions else None,
+            defender_pos=hist("defender_pos", st0.defender_pos) if record_positions else None,
             final=st,
             hvu_log_hazard=log_h0,
             attacker_log_hazard=log_ha,

@@ -12,6 +12,9 @@ every survival factor of the step. :func:`evaluate` is the one entry point the p
   fallback without a C compiler, and the reference the tests compare the others with;
 * the **neighbour-list kernel** (:mod:`.neighbors`): cell and Verlet lists, O(N + M) at constant
   density, for thousands of agents (``interaction="neighbor"``, or ``"auto"`` by size);
+* the **fused native step** (:mod:`.native_step`): not an evaluation but the whole physics step
+  (mode rules, integrator, P0 removals, log-space hazards) for n steps per C call, forward and
+  backward, around the native kernel's pair code; the simulator takes it where it applies;
 * the **compiled** variant (:mod:`.compiled`): the torch kernel through ``torch.compile``
   (``compile=True``, the scenario field ``compile_kernel``).
 
@@ -27,7 +30,7 @@ import math
 import torch
 
 from ..model import Params
-from . import compiled, native, torch_pairs
+from . import compiled, native, native_step, torch_pairs
 from .hazards import log1mexp_of_log, log_hazards, log_pair_hazard
 from .neighbors import NeighborLists, evaluate_neighbors
 from .shared import Evaluation, in_chunks
@@ -52,7 +55,10 @@ __all__ = [
     "release_scratch",
     "resolve_interaction",
     "use_native_kernel",
+    "use_native_step",
 ]
+
+use_native_step = native_step.use_native_step
 
 release_scratch = torch_pairs.release_scratch
 

@@ -49,12 +49,15 @@ import torch
 from ...files import TrustedFile, make_private_dir, open_trusted, sha256_file
 from ..model import ERFC_CAP
 
-__all__ = ["PairKernel", "available", "backward", "build", "cache_dir", "check_inputs", "forward", "library_name",
-           "open_verified", "status"]
+__all__ = ["PairKernel", "available", "backward", "build", "cache_dir", "check_inputs", "constants", "forward", "library_name",
+           "open_verified", "refused", "status"]
 
 log = logging.getLogger("swarm_env")
 
 _SOURCES = ("_pairs.c", "_pairs_impl.h")
+# every library built here: its name prefix -> its sources (the first is compiled, it includes the
+# others); the fused step (:mod:`.native_step`) includes the pair kernel
+LIBRARIES = {"pairs": _SOURCES, "step": ("_step.c", "_step_impl.h", *_SOURCES)}
 _ABI = 1
 _COMPILE_FLAGS = ["-O3", "-std=c99", "-fPIC", "-pthread", "-fno-math-errno", "-fno-trapping-math",
                   "-funsafe-math-optimizations", "-ffinite-math-only", "-ffp-contract=fast"]
@@ -118,23 +121,26 @@ def _run(cmd: list[str], cwd: str | None = None) -> tuple[bool, str]:
     return done.returncode == 0, (done.stderr or done.stdout).strip()
 
 
-def library_name() -> str:
-    """The file name of this build of the kernel: ``pairs-<key>.so``, the key hashing the sources, the
-    compiler and its version, the flags, the CPU's feature flags, the ABI and the platform."""
+def library_name(prefix: str = "pairs") -> str:
+    """The file name of this build of library ``prefix`` (:data:`LIBRARIES`): ``<prefix>-<key>.so``, the
+    key hashing the sources, the compiler and its version, the flags, the CPU's feature flags, the ABI
+    and the platform."""
     cc = _compiler()
     _, version = _run([cc, "--version"]) if cc else (False, "")
     key = hashlib.sha256()
-    for part in (*_sources().values(), (cc or "").encode(), version.encode(),
+    for part in (*_sources(prefix).values(), (cc or "").encode(), version.encode(),
                  repr((_COMPILE_FLAGS, _LINK_FLAGS, _variants())).encode(), _cpu_signature().encode(), str(_ABI).encode(),
                  platform.platform().encode()):
         key.update(part)
         key.update(b"\0")
-    return f"pairs-{key.hexdigest()[:20]}{'.dll' if os.name == 'nt' else '.so'}"
+    return f"{prefix}-{key.hexdigest()[:20]}{'.dll' if os.name == 'nt' else '.so'}"
 
 
-def _sources() -> dict[str, bytes]:
+def _sources(prefix: str = "pairs") -> dict[str, bytes]:
+    if prefix not in LIBRARIES:
+        raise ValueError(f"unknown native library {prefix!r}; one of {sorted(LIBRARIES)}")
     pkg = resources.files(__package__)
-    return {name: pkg.joinpath(name).read_bytes() for name in _SOURCES}
+    return {name: pkg.joinpath(name).read_bytes() for name in LIBRARIES[prefix]}
 
 
 def _digest_path(lib: Path) -> Path:
@@ -174,8 +180,10 @@ def _discard(path: Path) -> None:
             p.unlink()
 
 
-def build() -> Path:
-    """Compile the kernel into a private cache folder (a no-op when a verified build is there) and return its path.
+def build(prefix: str = "pairs") -> Path:
+    """Compile library ``prefix`` (:data:`LIBRARIES`: the pair kernel, or the fused step of
+    :mod:`.native_step`) into a private cache folder (a no-op when a verified build is there) and
+    return its path.
 
     The folder is ``$SWARM_NATIVE_CACHE`` or ``~/.cache/swarm_env/native`` if it is a private folder
     of this user's (created with mode 0700), else ``$TMPDIR/swarm_env-native-<uid>`` under the same
@@ -191,7 +199,7 @@ def build() -> Path:
     cc = _compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (looked for $CC, cc, gcc, clang)")
-    name = library_name()
+    name = library_name(prefix)
     why = []
     for folder in _candidate_dirs():
         try:
@@ -207,7 +215,7 @@ def build() -> Path:
             return lib
         _discard(lib)
         try:
-            _compile(cc, lib)
+            _compile(cc, lib, prefix)
         except OSError as exc:  # a full disk, a read-only folder: the next folder
             why.append(f"{folder}: {exc}")
             continue
@@ -215,37 +223,38 @@ def build() -> Path:
     folder = Path(tempfile.mkdtemp(prefix=f"swarm_env-native-{_user()}-"))  # private (0700), new, this process's
     lib = folder / name
     try:
-        _compile(cc, lib)
+        _compile(cc, lib, prefix)
     except OSError as exc:
         shutil.rmtree(folder, ignore_errors=True)
         raise RuntimeError(f"no folder could hold the native kernel ({'; '.join([*why, str(exc)])})") from None
     return lib
 
 
-def _compile(cc: str, lib: Path) -> None:
+def _compile(cc: str, lib: Path, prefix: str = "pairs") -> None:
     """Build the library into ``lib`` (and its digest beside it), atomically; raises RuntimeError when
     the compiler fails, OSError when the folder cannot take the files (nothing is left behind)."""
     with tempfile.TemporaryDirectory(prefix="swarm-native-") as tmp:
-        for fname, data in _sources().items():
+        sources = _sources(prefix)
+        for fname, data in sources.items():
             Path(tmp, fname).write_bytes(data)
         msg = ""
         for arch, omp in _variants():  # the fastest build this compiler makes
             # relative names in a fixed layout: the same inputs give the same bytes (concurrent builds agree)
-            ok, msg = _run([cc, *_COMPILE_FLAGS, *arch, *omp, "-c", "_pairs.c", "-o", "pairs.o"], cwd=tmp)
+            ok, msg = _run([cc, *_COMPILE_FLAGS, *arch, *omp, "-c", next(iter(sources)), "-o", f"{prefix}.o"], cwd=tmp)
             if ok:
-                ok, msg = _run([cc, *_LINK_FLAGS, *omp, "pairs.o", "-o", "pairs.so", "-lm"], cwd=tmp)
+                ok, msg = _run([cc, *_LINK_FLAGS, *omp, f"{prefix}.o", "-o", f"{prefix}.so", "-lm"], cwd=tmp)
             if ok:
                 break
         else:
             raise RuntimeError(f"{cc} failed to build the native kernel: {msg[-2000:]}")
-        so = Path(tmp, "pairs.so")
+        so = Path(tmp, f"{prefix}.so")
         _install(so.read_bytes(), _digest_path(lib), text=True, digest=sha256_file(so))
         _install(so.read_bytes(), lib)
 
 
 def _install(data: bytes, dest: Path, text: bool = False, digest: str = "") -> None:
     """Write ``data`` (or, with ``text``, the ``digest``) to ``dest`` via a private temporary file and a rename."""
-    fd, part = tempfile.mkstemp(dir=dest.parent, prefix=".pairs-", suffix=".part")
+    fd, part = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name.split('-')[0]}-", suffix=".part")
     try:
         os.fchmod(fd, 0o600)
         with os.fdopen(fd, "wb") as fh:
@@ -290,7 +299,7 @@ def _load() -> ctypes.CDLL | None:
             return None
         try:
             path = build()
-            with open_verified(path) or _refused(path) as checked:
+            with open_verified(path) or refused(path) as checked:
                 lib = ctypes.CDLL(checked.path)  # exactly the file that was checked
             if lib.swarm_pairs_abi() != _ABI:
                 raise RuntimeError("the cached library has another ABI version")
@@ -308,7 +317,8 @@ def _load() -> ctypes.CDLL | None:
         return lib
 
 
-def _refused(path: Path):
+def refused(path: Path):
+    """Raise the error of a library that does not pass :func:`open_verified` (for ``with ... or refused(p)``)."""
     raise RuntimeError(f"{path} does not pass the checks for a library to load")
 
 
@@ -342,6 +352,11 @@ def _params(p, dtype: torch.dtype):
                 p.lambda_d * p.dt, p.kernel_a, p.kernel_d, ERFC_CAP[dtype], 1.0 if series else 0.0]
         arr = _PRM_CACHE[key] = (ctypes.c_double * len(vals))(*vals)
     return arr
+
+
+def constants(p, dtype: torch.dtype):
+    """The kernel's constants as the C double array its entry points take (the fused step's start with them)."""
+    return _params(p, dtype)
 
 
 def _threads(b: int, n: int, m: int) -> int:
