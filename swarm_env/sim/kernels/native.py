@@ -50,7 +50,7 @@ from ...files import TrustedFile, make_private_dir, open_trusted, sha256_file
 from ..model import ERFC_CAP
 
 __all__ = ["PairKernel", "available", "backward", "build", "cache_dir", "check_inputs", "constants", "forward", "library_name",
-           "open_verified", "refused", "status"]
+           "load_verified", "open_verified", "refused", "status"]
 
 log = logging.getLogger("swarm_env")
 
@@ -298,9 +298,7 @@ def _load() -> ctypes.CDLL | None:
             _state["reason"] = "disabled by SWARM_NO_NATIVE"
             return None
         try:
-            path = build()
-            with open_verified(path) or refused(path) as checked:
-                lib = ctypes.CDLL(checked.path)  # exactly the file that was checked
+            lib = load_verified(build())
             if lib.swarm_pairs_abi() != _ABI:
                 raise RuntimeError("the cached library has another ABI version")
             for suf in ("_f32", "_f64"):
@@ -315,6 +313,26 @@ def _load() -> ctypes.CDLL | None:
             return None
         _state["lib"], _state["reason"] = lib, "in use"
         return lib
+
+
+# the verified files of the loaded libraries stay open: dlopen knows a library by the name it was
+# opened with (/proc/self/fd/N), and a second library opened through a reused N would be taken for
+# the first one (the step library for the pair kernel's)
+_OPEN_FILES: list[TrustedFile] = []
+
+
+def load_verified(path: Path) -> ctypes.CDLL:
+    """The library ``path`` loaded through the very file :func:`open_verified` checked (its fd kept
+    open while the process runs, so that its name is never another library's); RuntimeError if it
+    does not pass the checks."""
+    checked = open_verified(path) or refused(path)
+    try:
+        lib = ctypes.CDLL(checked.path)  # exactly the file that was checked
+    except BaseException:
+        checked.close()
+        raise
+    _OPEN_FILES.append(checked)
+    return lib
 
 
 def refused(path: Path):

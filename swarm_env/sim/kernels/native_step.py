@@ -82,9 +82,7 @@ def _load() -> ctypes.CDLL | None:
             _state["reason"] = "disabled by SWARM_NO_NATIVE"
             return None
         try:
-            path = native.build("step")
-            with native.open_verified(path) or native.refused(path) as checked:
-                lib = ctypes.CDLL(checked.path)  # exactly the file that was checked
+            lib = native.load_verified(native.build("step"))
             if lib.swarm_step_abi() != _ABI:
                 raise RuntimeError("the cached library has another ABI version")
             for suf in ("_f32", "_f64"):

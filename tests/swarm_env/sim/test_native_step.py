@@ -529,14 +529,16 @@ def test_the_backward_checks_the_tape_and_every_output_gradient():
 
 def test_the_step_library_is_built_under_the_trust_rule(tmp_path):
     """The step library goes through native.build: a private folder, a SHA-256 sidecar; a damaged
-    library is rebuilt, never loaded."""
+    library is rebuilt, never loaded. Loaded after the pair kernel (through a verified file whose
+    descriptor number could be the pair kernel's again), it is itself, not the pair kernel."""
     cache = tmp_path / "cache"
     code = """
-        from swarm_env.sim.kernels import native_step
+        from swarm_env.sim.kernels import native, native_step
+        assert native.available()
         print(native_step.available(), native_step.status())
     """
     r = _run(code, SWARM_NATIVE_CACHE=str(cache))
-    assert r.returncode == 0 and r.stdout.startswith("True in use"), r.stderr
+    assert r.returncode == 0 and r.stdout.startswith("True in use"), r.stderr + r.stdout
     libs = sorted(cache.glob("step-*.so"))
     assert len(libs) == 1 and (cache / (libs[0].name + ".sha256")).exists()
     assert (cache.stat().st_mode & 0o077) == 0
