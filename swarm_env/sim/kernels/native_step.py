@@ -34,7 +34,7 @@ inductor's slower erfc), while here a rollout of 1,200 steps is one forward and 
 
 The torch step stays the reference and the fallback: :func:`usable` says when a simulator takes this
 path (CPU, float32 / float64, the all-pairs interaction without ``compile_kernel``, the native pair
-kernel in use, not inside a compiled caller); ``SWARM_NO_NATIVE=1``,
+kernel in use, not inside a compiled caller); ``SWARM_NO_NATIVE=1``, ``SWARM_NO_NATIVE_STEP=1``,
 :func:`swarm_env.sim.kernels.use_native_kernel` (False) or :func:`use_native_step` (False) switch it
 off. The library is built and loaded under the pair kernel's one build and trust rule
 (:func:`.native.build` with ``prefix="step"``, :func:`.native.open_verified`), and every entry point
@@ -70,7 +70,8 @@ _PAIRS_PER_THREAD = 150_000
 
 _lock = threading.Lock()
 _state: dict = {"lib": None, "tried": False, "reason": "not built yet"}
-_ENABLED = {"on": True}
+# SWARM_NO_NATIVE_STEP=1: the torch step around the native pair kernel (A/B runs of whole commands)
+_ENABLED = {"on": not os.environ.get("SWARM_NO_NATIVE_STEP")}
 
 
 def _load() -> ctypes.CDLL | None:
