@@ -3,7 +3,8 @@
 Every ``--rev`` (default: 83e04a0, the issue's baseline, and ``main``, the code before issue 23's
 port) is exported with ``git archive`` into a temporary folder and run with this venv's Python
 (``PYTHONPATH`` puts its packages first, one thread); the arms run ``--repeats`` times in turn.
-Printed: each run's wall time and the load, the medians, and for ``optimize`` the objective of every
+Printed: each run's wall time, its CPU time (the command's user + system seconds: on a loaded
+machine the closer measure of its cost) and the load, the medians, and for ``optimize`` the objective of every
 iteration of each arm against the first (the largest difference, relative to the objective's scale)
 and the final 1 - Q0.
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -41,12 +43,13 @@ def run(cmd: list[str], root: Path, out: Path | None, env_extra: dict) -> tuple[
         full = [sys.executable, *full[1:]]
     else:
         full = [sys.executable, "-m", "train.cli", *full]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
     done = subprocess.run(full, cwd=root, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    wall, c1 = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode:
         raise SystemExit(f"{' '.join(full)} (in {root}) failed:\n{done.stderr[-3000:]}")
-    return wall, done.stdout
+    cpu = (c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime)
+    return wall, cpu, done.stdout
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,17 +65,19 @@ def main(argv: list[str] | None = None) -> int:
         arms = {rev: export(rev, Path(tmp) / f"rev-{i}") for i, rev in enumerate(revs)}
         arms["this checkout"] = ROOT
         walls: dict[str, list[float]] = {a: [] for a in arms}
+        cpus: dict[str, list[float]] = {a: [] for a in arms}
         outs: dict[str, Path] = {}
         stdout: dict[str, str] = {}
         for r in range(args.repeats):
             for i, (arm, root) in enumerate(arms.items()):
                 out = None if args.no_out else Path(tmp) / f"out-{i}-{r}"
-                w, so = run(cmd, root, out, {})
+                w, cpu, so = run(cmd, root, out, {})
                 walls[arm].append(w)
+                cpus[arm].append(cpu)
                 stdout[arm] = so
                 if out is not None:
                     outs[arm] = out
-                print(f"{arm} run {r}: {w:.1f} s (load {os.getloadavg()[0]:.2f})", flush=True)
+                print(f"{arm} run {r}: {w:.1f} s wall, {cpu:.1f} s CPU (load {os.getloadavg()[0]:.2f})", flush=True)
         m = {a: statistics.median(v) for a, v in walls.items()}
         print("median wall: " + ", ".join(f"{a} {m[a]:.1f} s" for a in arms)
               + f"; {revs[0]} / this checkout {m[revs[0]] / m['this checkout']:.1f}x")

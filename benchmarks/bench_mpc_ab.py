@@ -4,7 +4,7 @@ The same controller spec (default ``mpc``: every 5 s, one Adam iteration, a 20 s
 engagement from its best heuristic guess) is evaluated on the same P0 draws (paired:
 :func:`train.evaluation.evaluate_controller`, one batch of ``--runs``) with the native step on and
 off (:func:`swarm_env.sim.kernels.use_native_step`; off is the code path of main before issue 23's
-port), interleaved ``--repeats`` times. Printed: the wall time of every run with the load, the
+port), interleaved ``--repeats`` times. Printed: the wall and CPU time of every run with the load, the
 medians and their ratio, the re-plan compute, and the HVU survival (95 % Wilson interval) and
 attackers destroyed of each arm (the two arms agree to float rounding: the same plans in float32
 up to the last bits, so the same survival unless a draw sits on a rounding edge).
@@ -53,13 +53,13 @@ def main(argv: list[str] | None = None) -> int:
         for a in arms:
             native_step.use_native_step(a == "native")
             ctrl = resolve_controller(args.controller, sc)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = evaluate_controller(ctrl, sc, "P0", args.runs, args.seed, 0)
-            w = time.perf_counter() - t0
+            w, cpu = time.perf_counter() - t0, time.process_time() - c0
             walls[a].append(w)
             cost = ctrl.cost_summary() if hasattr(ctrl, "cost_summary") else {}
             res[a] = dict(out, **cost)
-            print(f"{a} step, run {r}: {w:.1f} s (load {os.getloadavg()[0]:.2f}); re-plans {cost.get('replans')}, "
+            print(f"{a} step, run {r}: {w:.1f} s wall, {cpu:.1f} s CPU (load {os.getloadavg()[0]:.2f}); re-plans {cost.get('replans')}, "
                   f"re-plan {cost.get('replan_wall_s', float('nan')):.1f} s "
                   f"({cost.get('replan_s_per_engagement', float('nan')):.4f} s / engagement)", flush=True)
     native_step.use_native_step(True)

@@ -8,7 +8,9 @@ main before issue 23's port) and ``native step``. Each builds the same
 :class:`agents.optimizer.TrajectoryObjective` (bench_opt.py's: scenario, mode, order 15, B = 1, the
 heuristic shell guess) and times one forward rollout (``value``) and one objective gradient
 (``value_and_grad``). Printed: the median and the minimum of every arm, gradient / forward, the
-speed-up against old, the objective values and the gradients' largest difference between the arms.
+speed-up against old, the objective values and the gradients' largest difference between the arms
+and to the float64 objective (in float32 the arms differ by their rounding: over 1,200 steps the
+native step's float32 objective is the closer one to float64's).
 
 Run (issue 23's measurement)::
 
@@ -98,6 +100,8 @@ def main(argv: list[str] | None = None) -> int:
                 times[a]["grad"].append(tg)
                 values[a] = (j, jg, g)
         native_step.use_native_step(True)
+        # the float64 objective (native step; the torch step agrees with it to ~1e-12) as the yardstick
+        j64, g64, _ = opt_new.TrajectoryObjective(args.scenario, args.mode, 0, args.order, "float64").value_and_grad(x)
         print(f"{args.scenario} {args.mode} order {args.order}, {args.dtype}, B = 1, {torch.get_num_threads()} thread(s), "
               f"{args.repeats} interleaved repeats, old = {args.rev}, load {os.getloadavg()[0]:.2f}")
         print("| arm | forward median (min) s | gradient median (min) s | gradient / forward | gradient speed-up vs old |")
@@ -108,10 +112,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {a} | {med[a]['fwd']:.3f} ({min(t['fwd']):.3f}) | {med[a]['grad']:.3f} ({min(t['grad']):.3f}) | "
                   f"{med[a]['grad'] / med[a]['fwd']:.2f} | {med['old']['grad'] / med[a]['grad']:.2f}x |")
         g_old = values["old"][2]
+        print(f"float64 (native step): objective {j64:.9g}; gradient max |g| {np.abs(g64).max():.4g}")
         for a in arms:
             j, jg, g = values[a]
-            print(f"{a}: objective {j:.9g} (with gradient {jg:.9g}); gradient max |g| {np.abs(g).max():.4g}, "
-                  f"largest difference to old's relative to its max {np.abs(g - g_old).max() / np.abs(g_old).max():.3g}")
+            print(f"{a}: objective {j:.9g} (with gradient {jg:.9g}; |J - J_float64| {abs(j - j64):.3g}); gradient max "
+                  f"|g| {np.abs(g).max():.4g}, largest difference to old's relative to its max "
+                  f"{np.abs(g - g_old).max() / np.abs(g_old).max():.3g}, to float64's {np.abs(g - g64).max() / np.abs(g64).max():.3g}")
     return 0
 
 

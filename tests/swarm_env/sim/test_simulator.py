@@ -243,11 +243,30 @@ def test_one_pairwise_evaluation_per_step(monkeypatch):
         return orig(*a, **k)
 
     monkeypatch.setattr(kernels, "evaluate", counting)  # the one entry point of the pair evaluation
+    monkeypatch.setitem(kernels.native_step._ENABLED, "on", False)  # the torch step (the native one evaluates in C)
     sim = Simulator(load_scenario("small_20v5", t_final=1.0), 2, seed=0)
     sim.reset()
     assert len(calls) == 1
     sim.rollout()
     assert len(calls) == 1 + sim.n_steps
+
+
+def test_a_rollout_on_the_native_step_is_one_native_call(monkeypatch):
+    ns = kernels.native_step
+    if not ns.available():
+        pytest.skip(f"native step: {ns.status()}")
+    calls = []
+    orig = ns._forward
+
+    def counting(*a, **k):
+        calls.append(a[0].n)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(ns, "_forward", counting)
+    sim = Simulator(load_scenario("small_20v5", t_final=1.0), 2, seed=0, mode="P2")
+    sim.reset()
+    sim.rollout(defender_pos=sim.state.defender_pos[None].expand(sim.n_steps + 1, -1, -1, -1))
+    assert calls == [sim.n_steps]  # every step in one call
 
 
 def test_defender_double_integrator_and_box_clip():

@@ -235,6 +235,8 @@ def test_cpp_wrapper_failure_retries_default_options(monkeypatch, fresh_decision
         return fn
 
     monkeypatch.setattr(torch, "compile", fake_compile)
+    # bit for bit: the pure function is the torch step (the native step agrees to float rounding)
+    monkeypatch.setitem(kernels.native_step._ENABLED, "on", False)
     for mode in MODES:
         sc = _hot(mode)
         ref, got = (Simulator(sc, 2, seed=8) for _ in range(2))
