@@ -27,14 +27,18 @@ import torch
 from swarm_env import ENV_ID, Simulator, files
 from swarm_env.envs.hvu_defense_v0 import parallel_env
 from swarm_env.envs.vec_env import HVUDefenseVecEnv
-from swarm_env.sim import compilation
+from swarm_env.sim import compilation, kernels
 
 N_SUB = 3
 HOT = dict(attacker_distance=4.0, attacker_spread=6.0, defender_radius=3.0, lambda_a=1.0, lambda_d=1.0, t_final=3.0)
 
 
 @pytest.fixture(autouse=True)
-def _fresh(compile_enabled):
+def _fresh(compile_enabled, monkeypatch):
+    # the stand-ins of torch.compile run the pure (torch-step) decision and the comparisons with the
+    # eager episode are bit for bit: the eager episode on the torch step too (the native step agrees
+    # with it to float rounding: test_native_step.py)
+    monkeypatch.setitem(kernels.native_step._ENABLED, "on", False)
     compilation.reset_compiled_decisions()
     yield
     compilation.reset_compiled_decisions()
