@@ -527,10 +527,22 @@ def test_the_backward_checks_the_tape_and_every_output_gradient():
                                 st.defender_q[:, :4])
 
 
+def test_the_step_library_loaded_after_the_pair_kernel_is_itself():
+    """Both libraries are loaded through verified files (/proc/self/fd/N); the second one, whose
+    descriptor number could be the first one's again, is itself, not the pair kernel (dlopen knows
+    libraries by that name). In a fresh process, from the cache the suite has built."""
+    r = _run("""
+        from swarm_env.sim.kernels import native, native_step
+        assert native.available()
+        print(native_step.available(), native_step.status())
+    """)
+    assert r.returncode == 0 and r.stdout.startswith("True in use"), r.stderr + r.stdout
+
+
+@pytest.mark.slow
 def test_the_step_library_is_built_under_the_trust_rule(tmp_path):
     """The step library goes through native.build: a private folder, a SHA-256 sidecar; a damaged
-    library is rebuilt, never loaded. Loaded after the pair kernel (through a verified file whose
-    descriptor number could be the pair kernel's again), it is itself, not the pair kernel."""
+    library is rebuilt, never loaded (two builds: about a minute)."""
     cache = tmp_path / "cache"
     code = """
         from swarm_env.sim.kernels import native, native_step
