@@ -59,8 +59,13 @@ class EnvSection(Strict):
     k_defenders: NonNegInt = 4
     shaping_attackers: NonNeg = 0.0
     shaping_defenders: NonNeg = 0.0
-    # the HVU's reward term: "survival" (change of Q_0) or "log_survival" (change of log Q_0, P1-P3)
-    reward: Literal["survival", "log_survival"] = "survival"
+    # the HVU's reward term: "survival" (change of Q_0; P0: of its alive flag), "log_survival" (change of
+    # log Q_0; P0: of the log of its conditional survival along the path) or "conditional_survival"
+    # (P0: change of that conditional survival, unbiased, no coin flip); swarm_env.envs.episode
+    reward: Literal["survival", "log_survival", "conditional_survival"] = "survival"
+    # the attacker shaping term: "realised" (decrease of the attackers' Q; P0: realised kills) or
+    # "expected" (P0: expected kills of every physics step)
+    attacker_shaping: Literal["realised", "expected"] = "realised"
     max_cycles: PosInt | None = None
     obs_clip: Annotated[float, BeforeValidator(to_number), Field(gt=0)] = 10.0
     # fixed layouts (a policy tied to one deployment, e.g. a residual on a plan): every engagement

@@ -17,9 +17,30 @@ Rules (MODEL.md, "Objective"; the issue's episode rules):
   minus the HVU's hazard over the decision: its episode sum is ``log Q_0(t_f)``, the negative of
   the optimisers' log H_0's argument, and it does not vanish where Q_0 is tiny (``Q_0`` itself
   does: once the HVU is all but lost the default reward is ~0 whatever the defenders do).
-* Termination of a whole engagement: P0 when the HVU is destroyed or every attacker is; P3
-  when every attacker has dropped below the threshold (nothing can change any more); never in
-  P1 and P2. A single defender terminates when it is destroyed (P0) or drops (P3).
+* P0 without the coin flip (``reward="conditional_survival"`` or ``"log_survival"`` in P0). The
+  HVU is static and shoots nobody, so its own removal changes nothing else: along the realised
+  path (attackers' and defenders' draws) its survival factor of physics step t is
+  ``1 - p_0(t) = prod over living attackers (1 - d_hvu_i dt)`` and ``C(t) = prod (1 - p_0)`` is
+  P(HVU alive at t | the path) (``exp(SimState.hvu_log_q)`` in P0). ``"conditional_survival"``
+  rewards ``C(after) - C(before)``: the episode sum is ``C(t_f) - 1``, whose mean is the P0
+  survival probability minus 1 (unbiased, as the coin flip's ``-1[destroyed]``, with far lower
+  variance: Rao-Blackwell). ``"log_survival"`` rewards ``log C(after) - log C(before)``, the sum of
+  the per-step ``log(1 - p_0(t))``: the episode sum is ``log C(t_f)`` (not unbiased for the
+  survival, but additive and non-vanishing). In both the episode is the world conditioned on the
+  HVU's survival: its destruction does not end the engagement (it ends when every attacker is
+  destroyed, or at t_f) and the observations show the HVU alive (``hvu_q = 1``, what a policy sees
+  while the HVU lives in evaluation); the critic features (view "critic") show ``C(t)``, on which
+  the value of ``"conditional_survival"`` depends multiplicatively. (Before the fix of this issue
+  ``log_survival`` was refused in P0: ``hvu_log_q`` was the log of the alive flag, 0 or -inf.)
+* ``attacker_shaping="expected"`` (P0): the attacker term is the expected number of attackers
+  destroyed, ``sum over physics steps and living attackers of (1 - r_i(t))`` (r_i the attacker's
+  survival factor of the step), instead of the realised count (same mean, lower variance). The
+  decision then runs its physics steps eagerly (it reads every step's factors). In P1-P3 the Q
+  decrease already is the expected value: "expected" equals "realised" there.
+* Termination of a whole engagement: P0 when the HVU is destroyed or every attacker is (only the
+  latter with a conditional reward); P3 when every attacker has dropped below the threshold
+  (nothing can change any more); never in P1 and P2. A single defender terminates when it is
+  destroyed (P0) or drops (P3).
 * Truncation: at t_final, or after ``max_cycles`` decisions, unless terminated.
 """
 
@@ -27,17 +48,20 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
+import numpy as np
 import torch
+from gymnasium import spaces
 
 from ..sim.scenario import Scenario, load_scenario
 from ..sim.simulator import SimState, Simulator
 from .observations import ObservationSpec, defender_observations, global_state
 
-__all__ = ["SUMMARY_FIELDS", "DecisionResult", "EngagementCore", "EnvConfig", "Readout", "make_config", "summary",
-           "survivors"]
+__all__ = ["ATTACKER_SHAPING", "REWARDS", "SUMMARY_FIELDS", "DecisionResult", "EngagementCore", "EnvConfig", "Readout",
+           "critic_dim", "critic_observations", "critic_space", "critic_view", "hvu_conditional", "make_config",
+           "policy_view", "summary", "survivors"]
 
 DECISION_SECONDS = 0.5
 
@@ -56,10 +80,21 @@ class EnvConfig:
     dtype: torch.dtype = torch.float32
     compile: bool = False
     reward: str = "survival"
+    attacker_shaping: str = "realised"
 
     @property
     def mode(self) -> str:
         return self.scenario.mode
+
+    @property
+    def hvu_conditional(self) -> bool:
+        """P0 with a reward on the HVU's conditional survival (the module docstring)."""
+        return hvu_conditional(self.scenario.mode, self.reward)
+
+    @property
+    def expected_kills(self) -> bool:
+        """P0 with the expected-kill attacker shaping (the decision runs eagerly, step by step)."""
+        return self.scenario.mode == "P0" and self.attacker_shaping == "expected" and self.shaping_attackers != 0.0
 
     @property
     def n_decisions(self) -> int:
@@ -76,15 +111,21 @@ class EnvConfig:
             "shaping_defenders": self.shaping_defenders,
             "max_cycles": self.max_cycles,
             "reward": self.reward,
+            "attacker_shaping": self.attacker_shaping,
         }
 
 
 ENV_OPTIONS = (
     "scenario", "mode", "action_repeat", "k_attackers", "k_defenders", "shaping_attackers",
-    "shaping_defenders", "max_cycles", "obs_clip", "device", "dtype", "compile", "reward",
+    "shaping_defenders", "max_cycles", "obs_clip", "device", "dtype", "compile", "reward", "attacker_shaping",
 )
-REWARDS = ("survival", "log_survival")
+REWARDS = ("survival", "log_survival", "conditional_survival")
+ATTACKER_SHAPING = ("realised", "expected")
 
+
+def hvu_conditional(mode: str, reward: str) -> bool:
+    """P0 with a reward on the HVU's conditional survival along the path (module docstring)."""
+    return mode == "P0" and reward in ("log_survival", "conditional_survival")
 
 
 def make_config(
@@ -101,6 +142,7 @@ def make_config(
     dtype: torch.dtype = torch.float32,
     compile: bool | None = None,
     reward: str = "survival",
+    attacker_shaping: str = "realised",
     **overrides: Any,
 ) -> EnvConfig:
     """Resolve the keyword arguments every face accepts.
@@ -126,8 +168,13 @@ def make_config(
             multiple of ``action_repeat``) runs eagerly rather than compiling a second function.
             Falls back to eager with one warning when compilation fails or no C++ compiler is
             found (or, for an explicit True, when ``SWARM_NO_COMPILE`` is set).
-        reward: "survival" (the HVU's term is the change of Q_0, default) or "log_survival"
-            (the change of log Q_0: minus the hazard, P1-P3 only; module docstring).
+        reward: "survival" (the HVU's term is the change of Q_0, default; in P0 of its alive
+            flag), "log_survival" (the change of log Q_0: minus the hazard; in P0 of the log of
+            the HVU's conditional survival along the path) or "conditional_survival" (in P0 the
+            change of that conditional survival, unbiased for the survival; in P1-P3 the same as
+            "survival"); module docstring.
+        attacker_shaping: "realised" (default: the decrease of the attackers' Q, in P0 the
+            realised kills) or "expected" (in P0 the expected kills of every physics step).
         **overrides: any :class:`Scenario` field (``t_final=5``, ``n_attackers=10``, ...).
 
     Raises:
@@ -161,12 +208,12 @@ def make_config(
         raise ValueError(f"compile must be True, False or None (default: on unless SWARM_NO_COMPILE), got {compile!r}")
     if reward not in REWARDS:
         raise ValueError(f"reward must be one of {', '.join(map(repr, REWARDS))}, got {reward!r}")
-    if reward == "log_survival" and sc.mode == "P0":
-        raise ValueError("reward='log_survival' needs a deterministic mode (P1, P2, P3): in P0 Q_0 is the HVU's "
-                         "alive flag and log Q_0 jumps to -inf when it is destroyed; use reward='survival' in P0")
+    if attacker_shaping not in ATTACKER_SHAPING:
+        raise ValueError(f"attacker_shaping must be one of {', '.join(map(repr, ATTACKER_SHAPING))}, "
+                         f"got {attacker_shaping!r}")
     obs = ObservationSpec.from_scenario(sc, k_attackers=k_attackers, k_defenders=k_defenders, clip=obs_clip)
     return EnvConfig(sc, action_repeat, obs, float(shaping_attackers), float(shaping_defenders), max_cycles,
-                     str(device), dtype, bool(compile), reward)
+                     str(device), dtype, bool(compile), reward, attacker_shaping)
 
 
 SUMMARY_FIELDS = ("hvu_q", "hvu_alive", "attackers_alive", "defenders_alive", "attackers_q_sum", "defenders_q_sum", "t")
@@ -204,9 +251,11 @@ def _active(mode: str, st: SimState) -> torch.Tensor:
     return torch.ones_like(st.defender_alive)
 
 
-def _terminal(mode: str, st: SimState) -> torch.Tensor:
+def _terminal(mode: str, st: SimState, conditional: bool = False) -> torch.Tensor:
     """(B,) engagements in a terminal state (the module docstring's rules)."""
     if mode == "P0":
+        if conditional:  # the world conditioned on the HVU's survival: only the attackers' end counts
+            return ~st.attacker_alive.any(-1)
         return ~st.hvu_alive | ~st.attacker_alive.any(-1)
     if mode == "P3":
         return ~st.attacker_alive.any(-1)
@@ -215,8 +264,12 @@ def _terminal(mode: str, st: SimState) -> torch.Tensor:
 
 def _reward(before: SimState, after: SimState, shaping_attackers: float, shaping_defenders: float,
             kind: str = "survival") -> torch.Tensor:
+    """The team reward of a decision (module docstring); ``shaping_attackers = 0`` leaves the
+    attacker term to the caller (the expected-kill shaping)."""
     if kind == "log_survival":
         r = after.hvu_log_q.double() - before.hvu_log_q.double()
+    elif kind == "conditional_survival":
+        r = torch.exp(after.hvu_log_q.double()) - torch.exp(before.hvu_log_q.double())
     else:
         r = after.hvu_q.double() - before.hvu_q.double()
     if shaping_attackers:
@@ -224,6 +277,47 @@ def _reward(before: SimState, after: SimState, shaping_attackers: float, shaping
     if shaping_defenders:
         r = r - shaping_defenders * (before.defender_q.double().sum(-1) - after.defender_q.double().sum(-1))
     return r
+
+
+def policy_view(st: SimState, conditional: bool) -> SimState:
+    """The state a policy observes: with a conditional reward (P0) the HVU shows alive (``hvu_q = 1``),
+    as it is whenever a decision still matters in evaluation."""
+    if not conditional:
+        return st
+    return replace(st, hvu_q=torch.ones_like(st.hvu_q))
+
+
+def critic_view(st: SimState, conditional: bool) -> SimState:
+    """The state a critic reads: with a conditional reward (P0) ``hvu_q`` is the HVU's conditional
+    survival ``C(t) = exp(hvu_log_q)`` (the value of "conditional_survival" scales with it)."""
+    if not conditional:
+        return st
+    return replace(st, hvu_q=torch.exp(st.hvu_log_q))
+
+
+def critic_dim(spec: ObservationSpec) -> int:
+    """Width of :func:`critic_observations`: the defender's observation, the global state, its one-hot id."""
+    return spec.obs_dim + spec.state_dim + spec.n_defenders
+
+
+def critic_space(spec: ObservationSpec) -> spaces.Box:
+    """The Box of :func:`critic_observations` rows."""
+    o_lo, o_hi = spec.obs_bounds()
+    s_lo, s_hi = spec.state_bounds()
+    m = spec.n_defenders
+    return spaces.Box(np.concatenate([o_lo, s_lo, np.zeros(m, np.float32)]),
+                      np.concatenate([o_hi, s_hi, np.ones(m, np.float32)]), dtype=np.float32)
+
+
+def critic_observations(st: SimState, spec: ObservationSpec, conditional: bool = False) -> torch.Tensor:
+    """(B, M, :func:`critic_dim`): per defender its own observation (what the actor reads, first
+    ``spec.obs_dim`` columns), then the global state and the defender's one-hot id (what only a
+    centralised critic reads: :class:`agents.central_critic.CentralCriticPolicy`)."""
+    obs = defender_observations(policy_view(st, conditional), spec)
+    g = global_state(critic_view(st, conditional), spec)
+    b, m = obs.shape[:2]
+    eye = torch.eye(m, dtype=obs.dtype, device=obs.device)
+    return torch.cat([obs, g[:, None, :].expand(b, m, -1), eye[None].expand(b, m, m)], dim=-1)
 
 
 @dataclass(frozen=True)
@@ -234,7 +328,9 @@ class Readout:
     observation)`` handed to :meth:`Simulator.decide`: with ``compile=True`` it runs inside the
     compiled decision (one fused graph with the physics), eagerly it runs after the steps; the
     same code either way. ``view`` picks the observation: "defenders" (per defender, (B, M,
-    obs_dim)), "global" (the global state, (B, state_dim)) or "none" (an empty tensor).
+    obs_dim)), "global" (the global state, (B, state_dim)), "critic" (per defender its observation,
+    the global state and its id, :func:`critic_observations`) or "none" (an empty tensor).
+    ``expected_kills``: the attacker shaping is added by the caller (:class:`EngagementCore`).
     """
 
     mode: str
@@ -243,18 +339,26 @@ class Readout:
     obs: ObservationSpec
     view: str = "defenders"
     reward: str = "survival"
+    expected_kills: bool = False
+
+    @property
+    def conditional(self) -> bool:
+        return hvu_conditional(self.mode, self.reward)
 
     def observe(self, st: SimState) -> torch.Tensor:
         if self.view == "defenders":
-            return defender_observations(st, self.obs).to(torch.float32)
+            return defender_observations(policy_view(st, self.conditional), self.obs).to(torch.float32)
         if self.view == "global":
-            return global_state(st, self.obs).to(torch.float32)
+            return global_state(policy_view(st, self.conditional), self.obs).to(torch.float32)
+        if self.view == "critic":
+            return critic_observations(st, self.obs, self.conditional).to(torch.float32)
         return st.hvu_q.new_zeros(st.hvu_q.shape[0], 0, dtype=torch.float32)
 
     def __call__(self, before: SimState, after: SimState) -> tuple[torch.Tensor, ...]:
+        shaping_attackers = 0.0 if self.expected_kills else self.shaping_attackers
         return (
-            _reward(before, after, self.shaping_attackers, self.shaping_defenders, self.reward),
-            _terminal(self.mode, after),
+            _reward(before, after, shaping_attackers, self.shaping_defenders, self.reward),
+            _terminal(self.mode, after, self.conditional),
             _active(self.mode, after),
             summary(after),
             self.observe(after),
@@ -322,11 +426,11 @@ class EngagementCore:
         """The :class:`Readout` of this configuration with observation ``view`` (cached)."""
         r = self._readouts.get(view)
         if r is None:
-            if view not in ("defenders", "global", "none"):
-                raise ValueError(f"view must be 'defenders', 'global' or 'none', got {view!r}")
+            if view not in ("defenders", "global", "critic", "none"):
+                raise ValueError(f"view must be 'defenders', 'global', 'critic' or 'none', got {view!r}")
             cfg = self.config
             r = self._readouts[view] = Readout(self.mode, cfg.shaping_attackers, cfg.shaping_defenders, cfg.obs, view,
-                                                   cfg.reward)
+                                               cfg.reward, cfg.expected_kills)
         return r
 
     def reset(self, seed: int | Sequence[int] | None = None, env_ids: torch.Tensor | None = None) -> SimState:
@@ -337,6 +441,20 @@ class EngagementCore:
             self.decisions[env_ids] = 0
         self._started = True
         return st
+
+    def _decide_expected_kills(self, u: torch.Tensor, n: int, view: str) -> tuple[SimState, tuple[torch.Tensor, ...]]:
+        """``n`` physics steps with the held ``u``, adding ``shaping_attackers`` times the expected
+        attackers destroyed in each (``sum_i alive_i (1 - r_i)``, r_i = exp(log_att_i) of the step)."""
+        sim = self.sim
+        before = sim.state
+        kills = torch.zeros(sim.batch_size, dtype=torch.float64, device=before.hvu_q.device)
+        for _ in range(n):
+            st, ev = sim.state, sim.evaluation
+            kills = kills + (-torch.expm1(ev.log_att.double()) * st.attacker_alive.double()).sum(-1)
+            sim.step(u)
+        out = list(self.readout(view)(before, sim.state))
+        out[0] = out[0] + self.config.shaping_attackers * kills
+        return sim.state, tuple(out)
 
     def decide(self, a: torch.Tensor, view: str = "defenders") -> DecisionResult:
         """One decision for all engagements.
@@ -367,8 +485,11 @@ class EngagementCore:
         # compiled: one function per configuration; a short last decision (n < action_repeat) runs
         # eagerly instead of compiling a second one. Eager: exactly n sim.step(u)
         compiled = self.config.compile and n == self.config.action_repeat
-        after, (reward, terminated, active_after, summ, obs) = self.sim.decide(
-            u, n, self.readout(view), compiled=compiled)
+        if self.config.expected_kills:  # every physics step's factors: eagerly, step by step
+            after, (reward, terminated, active_after, summ, obs) = self._decide_expected_kills(u, n, view)
+        else:
+            after, (reward, terminated, active_after, summ, obs) = self.sim.decide(
+                u, n, self.readout(view), compiled=compiled)
         self.decisions += 1
         terminated = terminated.cpu()
         truncated = after.step.cpu() >= self.sim.n_steps

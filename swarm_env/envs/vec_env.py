@@ -11,6 +11,13 @@ Two layouts:
   is ``done``.
 * ``layout="centralised"``: one slot per engagement, the global state as observation and
   Box(-1, 1, (M * 3,)) actions (as :mod:`swarm_env.envs.gym_env`).
+* ``layout="shared", critic_state=True`` (centralised training, decentralised execution, as
+  MAPPO): the shared layout's slots, each observation extended by the global state and the
+  defender's one-hot id (:func:`swarm_env.envs.episode.critic_observations`: the defender's own
+  observation first, ``obs_dim`` columns). A policy whose actor reads only those first columns and
+  whose value function reads the whole row (:class:`agents.central_critic.CentralCriticPolicy`)
+  is a per-defender actor with a centralised critic, trained by SB3's PPO unchanged (the rows are
+  one flat Box, so VecMonitor, VecNormalize and the rollout buffer need nothing new).
 
 Engagements auto-reset independently (``reset()`` without a seed: the next episode of their own
 stream, exactly what ``ParallelEnv.reset()`` does). An end at t_f (or ``max_cycles``) sets
@@ -47,7 +54,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 from ..sim import rng
 from ..sim.simulator import layout_set
 from ..validation import as_real_array, check_seed
-from .episode import EngagementCore, make_config, summary_dict
+from .episode import EngagementCore, critic_observations, critic_space, make_config, policy_view, summary_dict
 from .observations import defender_observations, global_state
 
 __all__ = ["HVUDefenseVecEnv", "make_vec_env"]
@@ -75,11 +82,16 @@ class HVUDefenseVecEnv(VecEnv):
 
     def __init__(self, n_envs: int = 8, layout: str = "shared", seed: int | None = None,
                  render_mode: str | None = None, layout_seed: int | None = None,
-                 attacker_layouts: Sequence[int] | None = None, **kwargs: Any) -> None:
+                 attacker_layouts: Sequence[int] | None = None, critic_state: bool = False, **kwargs: Any) -> None:
         if layout not in _LAYOUTS:
             raise ValueError(f"layout must be 'shared' or 'centralised', got {layout!r}")
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive int, got {n_envs!r}")
+        if not isinstance(critic_state, bool):
+            raise ValueError(f"critic_state must be True or False, got {critic_state!r}")
+        if critic_state and _LAYOUTS.get(layout) != "shared":
+            raise ValueError("critic_state=True extends the shared layout's per-defender slots with the global state; "
+                             "the centralised layout already observes it (use layout='shared')")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if kwargs.get("compile") is None:  # see the docstring: eager unless asked
@@ -93,6 +105,8 @@ class HVUDefenseVecEnv(VecEnv):
                 "number of steps per decision (change t_final or action_repeat)"
             )
         self.layout = _LAYOUTS[layout]
+        self.critic_state = critic_state
+        self._view = "critic" if critic_state else ("global" if self.layout == "centralised" else "defenders")
         self.scenario = sc
         self.n_engagements = n_envs
         self.n_defenders = sc.n_defenders
@@ -103,7 +117,7 @@ class HVUDefenseVecEnv(VecEnv):
         spec = self.config.obs
         if self.layout == "shared":
             n_slots = n_envs * sc.n_defenders
-            obs_space = spec.observation_space()
+            obs_space = critic_space(spec) if critic_state else spec.observation_space()
             act_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
         else:
             n_slots = n_envs
@@ -159,9 +173,13 @@ class HVUDefenseVecEnv(VecEnv):
     # -- observations -------------------------------------------------------------------------
     def _raw_obs(self, st) -> torch.Tensor:
         """Observations of the engagements of ``st`` (any sub-batch), one row per slot."""
+        cond = self.config.hvu_conditional
         if self.layout == "centralised":
-            return global_state(st, self.config.obs).to(torch.float32)
-        obs = defender_observations(st, self.config.obs).to(torch.float32)
+            return global_state(policy_view(st, cond), self.config.obs).to(torch.float32)
+        if self.critic_state:
+            obs = critic_observations(st, self.config.obs, cond).to(torch.float32)
+        else:
+            obs = defender_observations(policy_view(st, cond), self.config.obs).to(torch.float32)
         return obs.reshape(obs.shape[0] * obs.shape[1], -1)
 
     def _obs(self, raw: torch.Tensor | None = None) -> np.ndarray:
@@ -211,7 +229,7 @@ class HVUDefenseVecEnv(VecEnv):
             raise RuntimeError("step_wait() without step_async(actions)")
         a = self._check_actions(self._actions)
         self._actions = None
-        res = self._core.decide(a, view="global" if self.layout == "centralised" else "defenders")
+        res = self._core.decide(a, view=self._view)
         ended = res.ended
         m = self.n_defenders
         final_t = res.observation.reshape(self.num_envs, -1)

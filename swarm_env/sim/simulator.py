@@ -132,6 +132,14 @@ class Simulator:
             raise RuntimeError("Simulator.state before reset(): call reset() first")
         return self._state
 
+    @property
+    def evaluation(self) -> Evaluation:
+        """The cached pair evaluation of the current state: F_k and the log survival factors of
+        the next step (read-only; the environments' expected-kill shaping reads ``log_att``)."""
+        if self._state is None:
+            raise RuntimeError("Simulator.evaluation before reset(): call reset() first")
+        return self._eval
+
     def set_state(self, state: SimState) -> None:
         """Continue from ``state`` (e.g. one saved earlier): branch Monte Carlo runs, re-run a window.
 

@@ -20,7 +20,11 @@ class SimState:
 
     In P0 the ``*_q`` are the alive flags as floats; in P3 ``*_alive`` is the threshold
     indicator; in P1 and P2 every ``*_alive`` stays true. ``hvu_log_q`` is log Q_0 accumulated
-    from its factors (it does not underflow where Q_0 does; in P0 it is 0 or -inf).
+    from its factors (it does not underflow where Q_0 does); in P0 it is the log of the HVU's
+    conditional survival along the realised path, the sum of its per-step log factors
+    log(1 - p_0(t)) over the living attackers whatever the HVU's own draws (the HVU is static and
+    shoots nobody, so its removal changes nothing else): exp of it is P(HVU alive | the path),
+    unbiased for the P0 survival probability (Rao-Blackwell).
     """
 
     t: torch.Tensor  # (B,)

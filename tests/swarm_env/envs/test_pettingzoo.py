@@ -269,10 +269,13 @@ def test_log_survival_reward_sums_to_log_q0():
     assert sum(next(iter(x[1].values())) for x in default[1:]) == pytest.approx(math.expm1(log_q0), abs=1e-5)
 
 
-def test_log_survival_reward_refused_where_undefined():
-    with pytest.raises(ValueError, match="reward='log_survival' needs a deterministic mode"):
-        parallel_env(mode="P0", reward="log_survival")
-    with pytest.raises(ValueError, match="reward must be one of 'survival', 'log_survival'"):
+def test_log_survival_reward_in_p0_and_unknown_reward():
+    # P0: the log of the HVU's conditional survival along the path (tests/swarm_env/envs/test_episode.py)
+    e = parallel_env(mode="P0", reward="log_survival", **FIGHT)
+    trace = _run(e, seed=2)
+    total = sum(next(iter(x[1].values())) for x in trace[1:])
+    assert math.isfinite(total) and total == pytest.approx(float(e.simulator.state.hvu_log_q[0]), abs=1e-9)
+    with pytest.raises(ValueError, match="reward must be one of 'survival', 'log_survival', 'conditional_survival'"):
         parallel_env(mode="P2", reward="hazard")
 
 
