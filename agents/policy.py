@@ -27,13 +27,14 @@ import numpy as np
 import torch
 
 from swarm_env import SimState, Simulator
+from swarm_env.envs.episode import critic_observations
 from swarm_env.envs.observations import ObservationSpec, defender_observations, global_state
 from swarm_env.files import read_npz
 
 from .spec import algo_class, is_run_folder, read_run_config
 
 __all__ = ["PolicyController", "build_sb3_policy", "is_run_folder", "load_normalization", "load_policy_file",
-           "read_run_config", "sb3_policy_kwargs"]
+           "read_run_config", "sb3_policy_class", "sb3_policy_kwargs"]
 
 POLICY_FORMAT = "swarm-engage policy v1"
 #: what the ``--help`` of every command taking a run folder says about SB3 zips
@@ -45,22 +46,39 @@ _NORM_KEYS = ("obs_mean", "obs_var", "obs_count", "ret_mean", "ret_var", "ret_co
 
 
 # -- the project's own files (no code runs when they are read) -----------------------------------
+def actor_obs_dim(cfg: Any) -> int:
+    """Width of a defender's own observation under ``cfg``'s observation options."""
+    return ObservationSpec(1, 1, k_attackers=cfg.env.k_attackers, k_defenders=cfg.env.k_defenders).obs_dim
+
+
 def sb3_policy_kwargs(cfg: Any) -> dict[str, Any]:
     """The ``policy_kwargs`` of a training config's SB3 policy (``cfg``: a TrainConfig)."""
     act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[cfg.policy.activation]
     pk: dict[str, Any] = {"net_arch": list(cfg.policy.net_arch), "activation_fn": act}
     if cfg.policy.log_std_init is not None and cfg.algo == "ppo":
         pk["log_std_init"] = cfg.policy.log_std_init
+    if cfg.policy.critic_policy:
+        d = actor_obs_dim(cfg)
+        pk.update(actor_dim=d, critic_dim=None if cfg.policy.critic == "central" else d,
+                  normalize_value=cfg.policy.value_norm, value_norm_beta=cfg.policy.value_norm_beta)
     return pk
 
 
+def sb3_policy_class(cfg: Any) -> Any:
+    """The SB3 policy class of a training config: ``MlpPolicy`` or :class:`agents.central_critic.CentralCriticPolicy`."""
+    if cfg.policy.critic_policy:
+        from .central_critic import CentralCriticPolicy
+
+        return CentralCriticPolicy
+    return algo_class(cfg.algo).policy_aliases["MlpPolicy"]
+
+
 def build_sb3_policy(cfg: Any, observation_space: Any, action_space: Any) -> Any:
-    """The (untrained) SB3 ``MlpPolicy`` a training config builds, without an algorithm or env."""
-    cls = algo_class(cfg.algo)
+    """The (untrained) SB3 policy a training config builds, without an algorithm or env."""
     kwargs = sb3_policy_kwargs(cfg)
     if cfg.algo != "td3":  # PPO and SAC pass use_sde to their policy
         kwargs["use_sde"] = bool(cfg.algo_kwargs.get("use_sde", False))
-    return cls.policy_aliases["MlpPolicy"](observation_space, action_space, lambda _: 0.0, **kwargs)
+    return sb3_policy_class(cfg)(observation_space, action_space, lambda _: 0.0, **kwargs)
 
 
 def _box(low: torch.Tensor, high: torch.Tensor) -> Any:
@@ -137,6 +155,9 @@ class PolicyController:
         name: label in tables.
         residual: a heuristic whose action (in units of u_max) the policy's is added to (the
             sum clipped to the box), as in training with ``policy.residual``.
+        critic_state: the shared layout's rows carry the global state and the defender's id
+            after its own observation (a centralised-critic policy, :mod:`agents.central_critic`;
+            its actor reads only the own observation).
     """
 
     open_loop = False
@@ -144,7 +165,7 @@ class PolicyController:
     def __init__(self, model: Any, layout: str = "shared", k_attackers: int = 8, k_defenders: int = 4,
                  obs_clip: float = 10.0, action_repeat: int | None = None, obs_rms: Any = None,
                  clip_obs: float = 10.0, epsilon: float = 1e-8, name: str = "policy",
-                 residual: str | None = None) -> None:
+                 residual: str | None = None, critic_state: bool = False) -> None:
         if layout not in ("shared", "centralised"):
             raise ValueError(f"layout must be 'shared' or 'centralised', got {layout!r}")
         self.model = model
@@ -155,6 +176,7 @@ class PolicyController:
         self.clip_obs, self.epsilon = clip_obs, epsilon
         self.name = name
         self.residual = residual
+        self.critic_state = bool(critic_state)
         self._base = None
         self._spec: ObservationSpec | None = None
         self._u: torch.Tensor | None = None
@@ -202,7 +224,7 @@ class PolicyController:
         return cls(model, layout=cfg.layout, k_attackers=cfg.env.k_attackers, k_defenders=cfg.env.k_defenders,
                    obs_clip=cfg.env.obs_clip, action_repeat=cfg.env.action_repeat, obs_rms=obs_rms,
                    clip_obs=cfg.normalize.clip_obs, name=name or f"{cfg.algo} {cfg.layout}",
-                   residual=cfg.policy.residual)
+                   residual=cfg.policy.residual, critic_state=cfg.policy.critic_policy)
 
     # -- controller interface ------------------------------------------------------------------
     def reset(self, sim: Simulator) -> None:
@@ -218,7 +240,10 @@ class PolicyController:
             if hasattr(self._base, "reset"):
                 self._base.reset(sim)
         want = self.model.observation_space.shape[0]
-        have = self._spec.obs_dim if self.layout == "shared" else self._spec.state_dim
+        if self.layout == "centralised":
+            have = self._spec.state_dim
+        else:
+            have = self._spec.obs_dim + (self._spec.state_dim + self._spec.n_defenders if self.critic_state else 0)
         if want != have:
             raise ValueError(
                 f"policy {self.name!r} expects observations of size {want} but scenario {sc.name!r} "
@@ -238,7 +263,10 @@ class PolicyController:
         if self._u is None or k % self._every == 0 or self._u.shape != state.defender_pos.shape:
             b, m = state.defender_pos.shape[:2]
             if self.layout == "shared":
-                obs = defender_observations(state, self._spec).to(torch.float32)
+                if self.critic_state:  # the actor reads the own-observation columns only
+                    obs = critic_observations(state, self._spec).to(torch.float32)
+                else:
+                    obs = defender_observations(state, self._spec).to(torch.float32)
                 obs = obs * state.defender_alive[..., None].to(obs.dtype)  # the absorbing dead observation
                 obs = obs.reshape(b * m, -1).cpu().numpy()
             else:

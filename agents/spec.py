@@ -96,6 +96,19 @@ class PolicySection(Strict):
     plan_lookahead: NonNeg | None = None
     activation: Literal["tanh", "relu"] = "tanh"
     log_std_init: Annotated[float, BeforeValidator(to_number)] | None = None
+    # SB3 PPO, shared layout: "central" gives the value function the global state and the defender's
+    # id while the actor keeps its own observation (agents.central_critic, MAPPO); "local" (default)
+    # the defender's observation only. value_norm: the value head in units of running return
+    # statistics. Either of critic: central / value_norm: true builds agents.central_critic's
+    # policy on the VecEnv's critic_state rows (so a local / central pair differs in nothing else)
+    critic: Literal["local", "central"] = "local"
+    value_norm: bool = False
+    value_norm_beta: Annotated[float, BeforeValidator(to_number), Field(ge=0, lt=1)] = 0.95
+
+    @property
+    def critic_policy(self) -> bool:
+        """The policy is :class:`agents.central_critic.CentralCriticPolicy` on critic_state rows."""
+        return self.critic == "central" or self.value_norm
 
 
 class NormalizeSection(Strict):
@@ -133,6 +146,14 @@ class PolicySpec(BaseModel):
     env: EnvSection = EnvSection()
     normalize: NormalizeSection = NormalizeSection()
     seed: NonNegInt = 0
+
+    @model_validator(mode="after")
+    def _check_critic(self) -> PolicySpec:
+        if self.policy.critic_policy and (self.algo != "ppo" or self.layout != "shared"):
+            raise ValueError(f"policy.critic: central / policy.value_norm need algo: ppo with layout: shared (a "
+                             f"per-defender actor), got algo: {self.algo}, layout: {self.layout}; remove them or "
+                             "change algo / layout")
+        return self
 
     @field_validator("algo_kwargs", mode="before")
     @classmethod

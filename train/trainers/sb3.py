@@ -47,7 +47,14 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
 from tqdm.auto import tqdm
 
-from agents.policy import NORM_FORMAT, POLICY_FORMAT, PolicyController, load_normalization, sb3_policy_kwargs
+from agents.policy import (
+    NORM_FORMAT,
+    POLICY_FORMAT,
+    PolicyController,
+    load_normalization,
+    sb3_policy_class,
+    sb3_policy_kwargs,
+)
 from agents.spec import algo_class
 from swarm_env import load_scenario
 from swarm_env.envs.vec_env import make_vec_env
@@ -65,7 +72,7 @@ from ..runs import (
     write_json,
 )
 
-__all__ = ["ResidualVecEnv", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
+__all__ = ["ResidualVecEnv", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
 
 
 # -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
@@ -216,7 +223,8 @@ class _Evaluate(BaseCallback):
                                 k_defenders=self.cfg.env.k_defenders, obs_clip=self.cfg.env.obs_clip,
                                 action_repeat=self.cfg.env.action_repeat,
                                 obs_rms=venv.obs_rms if venv is not None and venv.norm_obs else None,
-                                clip_obs=self.cfg.normalize.clip_obs, residual=self.cfg.policy.residual)
+                                clip_obs=self.cfg.normalize.clip_obs, residual=self.cfg.policy.residual,
+                                critic_state=self.cfg.policy.critic_policy)
         res = evaluate_training(ctrl, self.cfg, self.scenario)
         n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
         sc = self.scenario
@@ -235,6 +243,17 @@ class _Evaluate(BaseCallback):
             self.evaluate()
             self._next += self.freq
         return True
+
+
+class ValueNormUpdate(BaseCallback):
+    """Folds each rollout's returns into the value normalisation of a
+    :class:`agents.central_critic.CentralCriticPolicy` (after SB3 computed them, before the update)."""
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.model.policy.value_net.update(self.model.rollout_buffer.returns)
 
 
 # -- residual actions -------------------------------------------------------------------------------
@@ -280,7 +299,8 @@ class ResidualVecEnv(VecEnvWrapper):
 
 # -- model ------------------------------------------------------------------------------------------
 def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
-    venv = make_vec_env(n_envs=cfg.n_envs, layout=cfg.layout, seed=cfg.seed, **cfg.env_kwargs())
+    venv = make_vec_env(n_envs=cfg.n_envs, layout=cfg.layout, seed=cfg.seed, critic_state=cfg.policy.critic_policy,
+                        **cfg.env_kwargs())
     if cfg.policy.residual:
         venv = ResidualVecEnv(venv, cfg.policy.residual)
     venv = VecMonitor(venv)
@@ -304,7 +324,8 @@ def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
 
 def build_model(cfg: TrainConfig, venv, tensorboard_log: str | None):
     cls = algo_class(cfg.algo)
-    model = cls("MlpPolicy", venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
+    policy = sb3_policy_class(cfg) if cfg.policy.critic_policy else "MlpPolicy"
+    model = cls(policy, venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
                 policy_kwargs=sb3_policy_kwargs(cfg), device=cfg.device, **cfg.algo_kwargs)
     if cfg.policy.residual:
         zero_action_layer(model)
@@ -436,6 +457,8 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
             series.discard_after(start)
             purge_tensorboard(run / "tb", start + 1)  # what was logged at the checkpoint's step stays
         callbacks = [evaluator, checkpointer]
+        if cfg.policy.value_norm:
+            callbacks.append(ValueNormUpdate())
         if progress:
             callbacks.insert(0, _Progress(cfg.total_timesteps, start))
         t0 = time.perf_counter()
