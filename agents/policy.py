@@ -215,9 +215,21 @@ class PolicyController:
             hint = (f"; {zips[0]} is an SB3 zip, a third-party format that can run code when loaded: it is opened "
                     "only with PolicyController.load(..., trust_sb3_zip=True)") if zips else ""
             raise FileNotFoundError(f"{policy_file} does not exist{hint}")
+        return cls.from_model(cfg, model, norm_file, name)
+
+    @classmethod
+    def from_files(cls, cfg: Any, policy_file: str | Path, norm_file: str | Path | None = None,
+                   name: str | None = None) -> PolicyController:
+        """The controller of ``cfg`` (a run's PolicySpec) with the policy in ``policy_file`` (a
+        ``policy.pt``) and the statistics in ``norm_file`` (needed when the run normalises observations)."""
+        return cls.from_model(cfg, load_policy_file(policy_file, cfg), norm_file, name)
+
+    @classmethod
+    def from_model(cls, cfg: Any, model: Any, norm_file: str | Path | None = None,
+                   name: str | None = None) -> PolicyController:
         obs_rms = None
         if cfg.normalize.obs:
-            if not norm_file.exists():
+            if norm_file is None or not Path(norm_file).exists():
                 raise FileNotFoundError(f"{norm_file} does not exist (the run normalises observations)")
             stats = load_normalization(norm_file)
             obs_rms = _RunningStats(stats["obs_mean"], stats["obs_var"], stats["obs_count"])

@@ -150,6 +150,18 @@ class DaggerSection(Strict):
         return self
 
 
+class SelectSection(Strict):
+    """Model selection on validation draws (:mod:`train.trainers.selection`): every periodic
+    evaluation keeps its policy as a candidate; at the end all candidates meet the same ``layouts``
+    training-distribution attacker layouts x ``runs`` P0 draws, and the run folder loads the final
+    policy unless an earlier one is better by the ``level`` paired interval over the layouts."""
+
+    layouts: PosInt = 32
+    runs: PosInt = 16
+    seed: NonNegInt = 2024
+    level: Annotated[float, BeforeValidator(_num), Field(gt=0.5, lt=1)] = 0.95
+
+
 class CheckpointSection(Strict):
     freq: NonNegInt = 100_000  # timesteps between checkpoints (0: only at the end)
     keep: PosInt = 3
@@ -166,6 +178,7 @@ class TrainConfig(PolicySpec):
     total_timesteps: PosInt = 100_000
     eval: EvalSection = EvalSection()
     checkpoint: CheckpointSection = CheckpointSection()
+    select: SelectSection | None = None  # None: the run loads the best periodic evaluation (eval:)
     pretrain: PretrainSection | None = None
     apg: APGSection = APGSection()
     dagger: DaggerSection | None = None

@@ -89,9 +89,9 @@ def test_critic_state_needs_the_shared_layout():
 
 
 def test_config_refuses_a_central_critic_outside_shared_ppo():
-    with pytest.raises(Exception, match="policy.critic: central"):
+    with pytest.raises(Exception, match=r"policy\.critic: central"):
         load_train_config({"algo": "sac", "policy": {"critic": "central"}})
-    with pytest.raises(Exception, match="policy.critic: central"):
+    with pytest.raises(Exception, match=r"policy\.critic: central"):
         load_train_config({"algo": "ppo", "layout": "centralised", "policy": {"critic": "central"}})
 
 

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agents.feedback import APGController, save_apg_policy
+from agents.feedback import APGController, load_apg_policy, save_apg_policy
 from swarm_env import load_scenario
 
 from ..config import TrainConfig
@@ -29,6 +29,7 @@ from ..runs import (
     torch_bytes,
     write_json,
 )
+from .selection import Candidates, copy_candidate, select_policy
 
 __all__ = ["FeedbackTrainer", "layout_cycle", "train_feedback"]
 
@@ -96,9 +97,11 @@ def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | 
         start, elapsed0, eng_s = int(data["iteration"]), float(data["elapsed"]), float(data["engagement_seconds"])
         print(f"resuming {run} from {ckpt['state']} at iteration {start}")
     evals = EvalLog(run, resumed_at)
+    candidates = Candidates(run)
     checkpointer = Checkpoints(run, cfg.checkpoint.keep, saved_at=ckpt["timesteps"] if ckpt else None)
     if resume:
         checkpointer.discard_after(start)
+        candidates.discard_after(start)
         purge_tensorboard(run / "tb", start + 1)
     writer = SummaryWriter(log_dir=str(run / "tb" / "run_1"))
     t0 = time.perf_counter()
@@ -115,9 +118,13 @@ def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | 
         ctrl.policy.eval()
         out = evaluate_training(ctrl, cfg, scenario)
         ctrl.policy.train()
-        return evals.record(out, it, final, lambda: atomic_write_bytes(run / "best_policy.pt",
-                                                                      torch_bytes(save_apg_policy(ctrl.policy))),
-                            lambda tag, v: writer.add_scalar(tag, v, it), train_wall_s=elapsed(), engagement_seconds=eng_s)
+        rec = evals.record(out, it, final, lambda: atomic_write_bytes(run / "best_policy.pt",
+                                                                     torch_bytes(save_apg_policy(ctrl.policy))),
+                           lambda tag, v: writer.add_scalar(tag, v, it), train_wall_s=elapsed(), engagement_seconds=eng_s)
+        if cfg.select is not None:  # a candidate of the final selection (train.trainers.selection)
+            data = torch_bytes(save_apg_policy(ctrl.policy))
+            candidates.save(it, {"policy.pt": lambda p: atomic_write_bytes(p, data)})
+        return rec
 
     unit = "it" if algo == "apg" else "round"
     bar = tqdm(total=total, initial=start, desc=f"train {algo}", unit=unit, disable=not progress, dynamic_ncols=True)
@@ -143,10 +150,21 @@ def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | 
         final = evals.final_at(n) or evaluate(n, final=True)
         if not (run / "best_policy.pt").exists():
             shutil.copy(run / "policy.pt", run / "best_policy.pt")
+        selection = None
+        if cfg.select is not None:
+            if n not in candidates.steps():  # the final evaluation was recorded before a kill: keep its policy
+                data = torch_bytes(save_apg_policy(ctrl.policy))
+                candidates.save(n, {"policy.pt": lambda p: atomic_write_bytes(p, data)})
+            selection = select_policy(
+                run, cfg, scenario,
+                lambda k: APGController.from_config(cfg, load_apg_policy(candidates.path(k), cfg), name=f"{algo} {k}"),
+                lambda k: copy_candidate(run, k, ("policy.pt",)))
         result = {"name": cfg.name, "algo": algo, "layout": cfg.layout, "scenario": cfg.scenario, "timesteps": n,
                   "iterations": n, "engagement_seconds": eng_s, "wall_s": elapsed(),
                   "wall_s_this_session": time.perf_counter() - t0, "final_eval": final,
                   "best_eval_hvu_survival": evals.best, "resumed_from": ckpt["timesteps"] if ckpt else None}
+        if selection is not None:
+            result["selected_step"], result["selection_reason"] = selection["selected_step"], selection["reason"]
         write_json(run / "results.json", result)
     finally:
         bar.close()

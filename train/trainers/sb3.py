@@ -71,6 +71,7 @@ from ..runs import (
     torch_bytes,
     write_json,
 )
+from .selection import Candidates, copy_candidate, select_policy
 
 __all__ = ["ResidualVecEnv", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
 
@@ -114,6 +115,34 @@ def _save_pair(model, venv: VecNormalize | None, folder: Path, prefix: str) -> N
     buf = io.BytesIO()
     model.save(buf)
     atomic_write_bytes(folder / f"{prefix}model.zip", buf.getvalue())
+
+
+def save_candidate(model, venv: VecNormalize | None, run: Path, n: int) -> None:
+    """The policy at step ``n`` as a candidate of :mod:`train.trainers.selection` (policy.pt, statistics, zip)."""
+    writers = {"policy.pt": lambda p: _save_policy(model, p)}
+    if venv is not None:
+        writers["vecnormalize.npz"] = lambda p: _save_norm(venv, p)
+
+    def zip_(path: Path) -> None:
+        buf = io.BytesIO()
+        model.save(buf)
+        atomic_write_bytes(path, buf.getvalue())
+
+    writers["model.zip"] = zip_
+    Candidates(run).save(n, writers)
+
+
+def _select(cfg: TrainConfig, run: Path) -> dict[str, Any]:
+    """:func:`train.trainers.selection.select_policy` over the run's SB3 candidates."""
+    cands = Candidates(run)
+    scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+
+    def controller(n: int) -> PolicyController:
+        norm = cands.path(n, "vecnormalize.npz")
+        return PolicyController.from_files(cfg, cands.path(n), norm if norm.exists() else None, name=f"step {n}")
+
+    return select_policy(run, cfg, scenario, controller,
+                         lambda n: copy_candidate(run, n, ("policy.pt", "vecnormalize.npz", "model.zip")))
 
 
 def _save_state(model, path: Path) -> None:
@@ -230,9 +259,12 @@ class _Evaluate(BaseCallback):
         sc = self.scenario
         per_step = sc.n_defenders if self.cfg.layout == "shared" else 1  # slots per engagement
         decision_s = (self.cfg.env.action_repeat or max(1, round(0.5 / sc.dt))) * sc.dt
-        return self.log.record(res, n, final, lambda: _save_pair(self.model, venv, self.run, "best_"),
-                               self.logger.record, train_wall_s=time.perf_counter() - self._t0,
-                               engagement_seconds=n / per_step * decision_s)
+        out = self.log.record(res, n, final, lambda: _save_pair(self.model, venv, self.run, "best_"),
+                              self.logger.record, train_wall_s=time.perf_counter() - self._t0,
+                              engagement_seconds=n / per_step * decision_s)
+        if self.cfg.select is not None:  # the policy just evaluated is a candidate of the final selection
+            save_candidate(self.model, venv, self.run, n)
+        return out
 
     def final(self) -> dict[str, Any]:
         """The final evaluation; one already recorded at this timestep (a kill came after it) is reused."""
@@ -455,6 +487,7 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
         checkpointer = _Checkpoint(series, cfg.checkpoint.freq)
         if resume:
             series.discard_after(start)
+            Candidates(run).discard_after(start)
             purge_tensorboard(run / "tb", start + 1)  # what was logged at the checkpoint's step stays
         callbacks = [evaluator, checkpointer]
         if cfg.policy.value_norm:
@@ -482,12 +515,15 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
             for name in ("policy.pt", "vecnormalize.npz", "model.zip"):
                 if (run / name).exists():
                     shutil.copy(run / name, run / f"best_{name}")
+        selection = _select(cfg, run) if cfg.select is not None else None
         result = {
             "name": cfg.name, "algo": cfg.algo, "layout": cfg.layout, "scenario": cfg.scenario,
             "timesteps": int(model.num_timesteps), "wall_s_this_session": wall,
             "final_eval": final, "best_eval_hvu_survival": evaluator.best,
             "resumed_from": ckpt["timesteps"] if ckpt else None,
         }
+        if selection is not None:
+            result["selected_step"], result["selection_reason"] = selection["selected_step"], selection["reason"]
         write_json(run / "results.json", result)
     finally:
         if venv is not None:

@@ -108,7 +108,7 @@ def test_expected_kills_shaping_matches_realised_kills_in_mean(batch):
     has the mean of the realised kills, with a smaller variance."""
     w = 0.1
     base, _, _ = _episode("conditional_survival", batch=batch, seed=7)
-    exp_t, st, _ = _episode("conditional_survival", batch=batch, seed=7, shaping_attackers=w,
+    exp_t, _, _ = _episode("conditional_survival", batch=batch, seed=7, shaping_attackers=w,
                             attacker_shaping="expected")
     real_t, st_r, _ = _episode("conditional_survival", batch=batch, seed=7, shaping_attackers=w)
     expected = (exp_t - base) / w
@@ -138,7 +138,7 @@ def test_vecenv_conditional_observations_show_the_hvu_alive_and_critic_sees_c():
     hvu_col = spec.obs_slices()["hvu_q"].start
     seen_c = []
     for _ in range(env.config.n_decisions):
-        obs, rew, done, infos = env.step(rng.uniform(-1, 1, (env.num_envs, 3)).astype(np.float32))
+        obs, _, _, _ = env.step(rng.uniform(-1, 1, (env.num_envs, 3)).astype(np.float32))
         live = np.abs(obs).sum(-1) > 0
         assert np.all(obs[live, hvu_col] == 1.0)  # the actor's view: the HVU alive
         seen_c.append(obs[live, spec.obs_dim].min())  # the critic's hvu slot: C(t)
