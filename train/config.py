@@ -78,6 +78,21 @@ class PretrainSection(Strict):
     lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
 
 
+class AnchorSection(Strict):
+    """A decaying behaviour-cloning penalty to a teacher during PPO (fine-tuning from a distilled
+    student without forgetting it at once): after each PPO update, ``epochs`` passes of Adam at the
+    policy's learning rate on ``coef(t) * MSE(actor mean, teacher action)`` over the states of the
+    last rollout, the teacher (any controller spec, e.g. a ``swarm train`` run folder of the DAgger
+    student) labelling each decision as the rollout is collected; ``coef`` decays linearly from
+    ``coef`` to 0 over ``decay_timesteps`` (:class:`train.trainers.sb3.AnchorPenalty`)."""
+
+    controller: str
+    coef: NonNeg = 1.0
+    decay_timesteps: PosInt = 500_000
+    epochs: PosInt = 1
+    batch_size: PosInt = 2048
+
+
 class APGSection(Strict):
     """Analytic policy gradients through the differentiable simulator (``algo: apg``, :mod:`train.trainers.apg`).
 
@@ -180,6 +195,7 @@ class TrainConfig(PolicySpec):
     checkpoint: CheckpointSection = CheckpointSection()
     select: SelectSection | None = None  # None: the run loads the best periodic evaluation (eval:)
     pretrain: PretrainSection | None = None
+    anchor: AnchorSection | None = None
     apg: APGSection = APGSection()
     dagger: DaggerSection | None = None
     device: str = "cpu"
@@ -192,7 +208,8 @@ class TrainConfig(PolicySpec):
         except ScenarioError as exc:
             raise ValueError(f"scenario / scenario_overrides: {exc}") from None
         if self.algo in ("apg", "dagger"):
-            bad = [k for k, v in (("algo_kwargs", self.algo_kwargs), ("pretrain", self.pretrain)) if v]
+            bad = [k for k, v in (("algo_kwargs", self.algo_kwargs), ("pretrain", self.pretrain),
+                                  ("anchor", self.anchor)) if v]
             if bad or self.layout != "shared":
                 raise ValueError(f"algo {self.algo} trains one policy shared by the defenders (layout: shared) with "
                                  f"the {self.algo}: section's settings; remove {bad or ['layout']}")
@@ -202,6 +219,8 @@ class TrainConfig(PolicySpec):
             return self
         if self.dagger is not None:
             raise ValueError(f"dagger: is the section of algo dagger, not of algo {self.algo}; remove it or set algo: dagger")
+        if self.anchor is not None and self.algo != "ppo":
+            raise ValueError(f"anchor: (a BC penalty after each PPO update) needs algo: ppo, got algo: {self.algo}; remove it")
         cls = algo_class(self.algo)
         managed = sorted(set(self.algo_kwargs) & _MANAGED)
         if managed:

@@ -73,7 +73,7 @@ from ..runs import (
 )
 from .selection import Candidates, copy_candidate, select_policy
 
-__all__ = ["ResidualVecEnv", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
+__all__ = ["AnchorPenalty", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
 
 
 # -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
@@ -239,10 +239,12 @@ class _Evaluate(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
-        if self.freq and self.cfg.policy.residual and self.model.num_timesteps == 0 and not self.log.history:
-            # a residual policy starts as its base (near-zero correction): evaluated at timestep 0
-            # the base enters the best-model selection, so the kept best_policy.pt is never worse
-            # than the base on this evaluation (PPO fine-tuning can degrade it: docs/ppo_p2_drift.md)
+        initialised = self.cfg.policy.residual or self.cfg.pretrain is not None or self.cfg.anchor is not None
+        if self.freq and initialised and self.model.num_timesteps == 0 and not self.log.history:
+            # a residual policy starts as its base (near-zero correction), a cloned or anchored one as
+            # its teacher: evaluated at timestep 0 the initial policy is in the log and enters the
+            # best-model selection, so the kept best_policy.pt is never worse than it on this
+            # evaluation (PPO fine-tuning can degrade it: docs/ppo_p2_drift.md)
             self.evaluate()
             self.logger.dump(0)
 
@@ -288,6 +290,95 @@ class ValueNormUpdate(BaseCallback):
         self.model.policy.value_net.update(self.model.rollout_buffer.returns)
 
 
+class TeacherLabels(VecEnvWrapper):
+    """Records a teacher's action (in the policy's units: the residual base subtracted) for every slot
+    at every decision, for :class:`AnchorPenalty`. Wraps the raw VecEnv (below the residual wrapper)."""
+
+    def __init__(self, venv, teacher: str, residual: ResidualVecEnv | None = None) -> None:
+        super().__init__(venv)
+        from agents import resolve_controller
+
+        self.sim = venv.simulator
+        self.teacher = resolve_controller(teacher, self.sim.scenario)
+        self.residual = residual
+        self._u_max = self.sim.scenario.defender_max_accel
+        self.labels: list[np.ndarray] = []
+
+    def label(self) -> np.ndarray:
+        a = (self.teacher(self.sim.state) / self._u_max).clamp(-1, 1).to(torch.float32)
+        act = a.reshape(self.num_envs, -1).numpy()
+        return act - self.residual.base_actions() if self.residual is not None else act
+
+    def reset(self):
+        obs = self.venv.reset()
+        if hasattr(self.teacher, "reset"):
+            self.teacher.reset(self.sim)
+        return obs
+
+    def step_async(self, actions):
+        self.labels.append(self.label())
+        self.venv.step_async(actions)
+
+    def step_wait(self):
+        return self.venv.step_wait()
+
+
+class AnchorPenalty(BaseCallback):
+    """The decaying BC penalty of ``anchor:`` (:class:`train.config.AnchorSection`): after each PPO
+    update (at the start of the next rollout) ``epochs`` passes of ``coef(t) * MSE(actor mean,
+    teacher label)`` over the last rollout's living slots. Logs ``anchor/coef`` and ``anchor/mse``."""
+
+    def __init__(self, cfg: TrainConfig, labels: TeacherLabels) -> None:
+        super().__init__()
+        self.cfg, self.labels = cfg, labels
+        self._pending: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._opt = None
+
+    def coef(self) -> float:
+        a = self.cfg.anchor
+        return a.coef * max(0.0, 1.0 - self.model.num_timesteps / a.decay_timesteps)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buf = self.model.rollout_buffer
+        n = buf.buffer_size
+        lab = np.stack(self.labels.labels[-n:])  # (n_steps, n_envs, act)
+        self.labels.labels.clear()
+        obs = torch.as_tensor(buf.observations.reshape(n * buf.n_envs, -1), dtype=torch.float32)
+        y = torch.as_tensor(lab.reshape(n * buf.n_envs, -1), dtype=torch.float32)
+        keep = obs.abs().sum(-1) > 0  # the absorbing dead observation is all zeros
+        self._pending = (obs[keep], y[keep])
+
+    def _on_rollout_start(self) -> None:  # after the PPO update of the last rollout
+        if self._pending is None:
+            return
+        x, y = self._pending
+        self._pending = None
+        c = self.coef()
+        if c <= 0 or len(x) == 0:
+            return
+        pol = self.model.policy
+        if self._opt is None:
+            params = [p for p in pol.parameters() if p.requires_grad]
+            self._opt = torch.optim.Adam(params, lr=float(self.model.lr_schedule(1.0)))
+        g = torch.Generator().manual_seed(self.cfg.seed + int(self.model.num_timesteps))
+        bs = self.cfg.anchor.batch_size
+        for _ in range(self.cfg.anchor.epochs):
+            perm = torch.randperm(len(x), generator=g)
+            for i in range(0, len(x), bs):
+                idx = perm[i : i + bs]
+                loss = c * torch.nn.functional.mse_loss(_actor_actions(self.model, x[idx]), y[idx])
+                self._opt.zero_grad()
+                loss.backward()
+                self._opt.step()
+        with torch.no_grad():
+            mse = float(torch.nn.functional.mse_loss(_actor_actions(self.model, x), y))
+        self.logger.record("anchor/coef", c)
+        self.logger.record("anchor/mse", mse)
+
+
 # -- residual actions -------------------------------------------------------------------------------
 class ResidualVecEnv(VecEnvWrapper):
     """Adds a heuristic's action to the policy's: ``a_env = clip(a_policy + u_base / u_max, -1, 1)``.
@@ -330,11 +421,23 @@ class ResidualVecEnv(VecEnvWrapper):
 
 
 # -- model ------------------------------------------------------------------------------------------
+def _find(venv, cls):
+    """The wrapper of type ``cls`` in the chain of ``venv`` (or None)."""
+    while venv is not None:
+        if isinstance(venv, cls):
+            return venv
+        venv = getattr(venv, "venv", None)
+    return None
+
+
 def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
     venv = make_vec_env(n_envs=cfg.n_envs, layout=cfg.layout, seed=cfg.seed, critic_state=cfg.policy.critic_policy,
                         **cfg.env_kwargs())
+    residual = None
     if cfg.policy.residual:
-        venv = ResidualVecEnv(venv, cfg.policy.residual)
+        venv = residual = ResidualVecEnv(venv, cfg.policy.residual)
+    if cfg.anchor is not None:  # the teacher labels each decision before the residual adds its base
+        venv = TeacherLabels(venv, cfg.anchor.controller, residual)
     venv = VecMonitor(venv)
     gamma = cfg.algo_kwargs.get("gamma", 0.99)
     if norm_from is not None:
@@ -492,6 +595,8 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
         callbacks = [evaluator, checkpointer]
         if cfg.policy.value_norm:
             callbacks.append(ValueNormUpdate())
+        if cfg.anchor is not None:
+            callbacks.append(AnchorPenalty(cfg, _find(venv, TeacherLabels)))
         if progress:
             callbacks.insert(0, _Progress(cfg.total_timesteps, start))
         t0 = time.perf_counter()

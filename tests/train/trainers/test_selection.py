@@ -99,3 +99,39 @@ def test_feedback_run_selects_on_validation(tmp_path):
     loaded = torch.load(out / "best_policy.pt", weights_only=True)["state_dict"]
     assert all(torch.equal(chosen[k], loaded[k]) for k in chosen)
     APGController.load(out)  # the folder loads the chosen policy
+
+
+ANCHOR = {**TINY, "name": "tiny_anchor", "select": None, "policy": {"net_arch": [32]},
+          "anchor": {"controller": "greedy", "coef": 5.0, "decay_timesteps": 480, "epochs": 3, "batch_size": 64},
+          "total_timesteps": 480, "eval": {"freq": 160, "episodes": 4}}
+
+
+@pytest.mark.slow
+def test_anchor_pulls_the_policy_to_its_teacher_and_decays(tmp_path):
+    """anchor: a decaying BC penalty to a teacher (here greedy): the actor's distance to the teacher
+    falls across the updates, and the run logs the timestep-0 evaluation of the initial policy."""
+    from stable_baselines3.common.callbacks import CallbackList
+
+    from train.trainers.sb3 import AnchorPenalty, TeacherLabels, _find, _make_env, build_model
+
+    cfg = load_train_config(ANCHOR)
+    venv = _make_env(cfg)
+    model = build_model(cfg, venv, None)
+    pen = AnchorPenalty(cfg, _find(venv, TeacherLabels))
+    mses = []
+
+    orig = pen._on_rollout_start
+
+    def spy():
+        orig()
+        mses.append(pen.logger.name_to_value.get("anchor/mse"))
+
+    pen._on_rollout_start = spy
+    model.learn(480, callback=CallbackList([pen]))
+    mses = [m for m in mses if m is not None]  # the first rollout has no update before it
+    assert len(mses) >= 2 and mses[-1] < mses[0]
+    assert pen.coef() == 0.0  # decayed to 0 at decay_timesteps
+    out = tmp_path / "run"
+    train(cfg, out, progress=False)
+    hist = json.loads((out / "eval_history.json").read_text())
+    assert hist[0]["timesteps"] == 0  # the initial (anchored) policy is evaluated before any update
