@@ -32,5 +32,8 @@ env:
   k_attackers: 8
   k_defenders: 4
 eval: {freq: 1, episodes: 100, mode: P0, layout_seed: 0}
+# the folder loads the final round's student unless an earlier round beats it on 32 training-distribution
+# layouts x 16 P0 draws by a paired interval (issue 28: the 100-run layout-0 evaluation tied and kept round 1)
+select: {layouts: 32, runs: 16}
 checkpoint: {freq: 1, keep: 1}
 torch_threads: 1
