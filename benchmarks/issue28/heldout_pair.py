@@ -48,8 +48,9 @@ def main() -> None:
     cfg = load_train_config(raw.get("train", raw))
     sc = load_scenario(cfg.scenario, **cfg.scenario_overrides)
     layouts = heldout_layout_seeds(a.layouts)
-    ctrls = {"greedy": resolve_controller("greedy", sc),
-             "final (policy.pt)": PolicyController.load(run, best=False)}
+    ctrls = {"greedy": resolve_controller("greedy", sc)}
+    if (run / "policy.pt").exists():
+        ctrls["final (policy.pt)"] = PolicyController.load(run, best=False)
     if (run / "best_policy.pt").exists():
         ctrls["best_policy.pt"] = PolicyController.load(run, best=True)
     if a.ckpt:
