@@ -1,6 +1,7 @@
 """``swarm train --config configs/train/NAME.yaml [--set key=value ...] [--out DIR | --resume DIR]``.
 
-Trains defenders with SB3 (PPO, SAC, TD3) on the batched environments; see
+Trains defenders with SB3 (PPO, SAC, TD3) on the batched environments, or with the project's own
+trainers (``algo: apg``, ``algo: dagger``); see
 :mod:`train.trainers` for the run folder, evaluation and checkpoint behaviour.
 """
 
@@ -12,10 +13,12 @@ from pathlib import Path
 
 import yaml
 
-from ._args import add_no_progress, add_set, positive_int
+from ._args import DEFAULT_THREADS, add_no_progress, add_set, threads
 
 NAME = "train"
-HELP = "Train defender policies with Stable-Baselines3 from a YAML config (resumable)."
+HELP = ("Train defender policies from a YAML config (resumable): PPO, SAC or TD3 with Stable-Baselines3, or the "
+        "project's own trainers, apg (analytic policy gradients through the simulator) and dagger (an MPC teacher "
+        "distilled into a feedback policy).")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -25,14 +28,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its newest checkpoint (its own config; "
                    "not with --config)")
     add_no_progress(p)
-    p.add_argument("--threads", type=positive_int, default=None,
-                   help="torch threads (default: the config's torch_threads, else torch's own choice)")
+    p.add_argument("--threads", type=threads, default=None,
+                   help="torch threads, 1 to 4 x the cores (default: the config's torch_threads, else 1 like every "
+                        "other command)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import TrainConfig, load_train_config
+    from ..config import TrainConfig, check_plans, config_path, load_train_config
     from ..runs import run_name
-    from ..trainers import train
+    from ..trainers import check_sizes, train
 
     if args.resume:
         if args.config:
@@ -54,11 +58,13 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_train_config(args.config, args.overrides)
         out = Path(args.out) if args.out else Path("runs") / run_name(cfg.scenario, cfg.name, cfg.seed)
     assert isinstance(cfg, TrainConfig)
-    if args.threads is not None:
-        cfg = cfg.model_copy(update={"torch_threads": args.threads})
+    if args.threads is not None or cfg.torch_threads is None:  # one default for every command's --threads
+        cfg = cfg.model_copy(update={"torch_threads": args.threads or DEFAULT_THREADS})
+    check_sizes(cfg, args.overrides)  # before anything is written or imported
+    check_plans(cfg, None if args.resume else config_path(args.config, "train"))
     print(f"run folder: {out}", flush=True)
     args.on_interrupt = f"resume with: swarm train --resume {out}"
-    res = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress)
+    res = train(cfg, out, resume=bool(args.resume), progress=not args.no_progress, overrides=args.overrides)
     ev = res["final_eval"]
     h = ev["hvu_survival"]
     print(f"\n{cfg.name}: {res['timesteps']} timesteps; final {ev['mode']} evaluation over {ev['runs']} runs: "
