@@ -48,7 +48,14 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor, VecNormalize
 from tqdm.auto import tqdm
 
-from agents.policy import NORM_FORMAT, POLICY_FORMAT, PolicyController, load_normalization, sb3_policy_kwargs
+from agents.policy import (
+    NORM_FORMAT,
+    POLICY_FORMAT,
+    PolicyController,
+    load_normalization,
+    sb3_policy_class,
+    sb3_policy_kwargs,
+)
 from agents.spec import algo_class
 from swarm_env import load_scenario
 from swarm_env.envs.vec_env import make_vec_env
@@ -66,8 +73,9 @@ from ..runs import (
     torch_bytes,
     write_json,
 )
+from .selection import Candidates, copy_candidate, select_policy
 
-__all__ = ["ResidualVecEnv", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
+__all__ = ["AnchorPenalty", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
 
 
 # -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
@@ -109,6 +117,34 @@ def _save_pair(model, venv: VecNormalize | None, folder: Path, prefix: str) -> N
     buf = io.BytesIO()
     model.save(buf)
     atomic_write_bytes(folder / f"{prefix}model.zip", buf.getvalue())
+
+
+def save_candidate(model, venv: VecNormalize | None, run: Path, n: int) -> None:
+    """The policy at step ``n`` as a candidate of :mod:`train.trainers.selection` (policy.pt, statistics, zip)."""
+    writers = {"policy.pt": lambda p: _save_policy(model, p)}
+    if venv is not None:
+        writers["vecnormalize.npz"] = lambda p: _save_norm(venv, p)
+
+    def zip_(path: Path) -> None:
+        buf = io.BytesIO()
+        model.save(buf)
+        atomic_write_bytes(path, buf.getvalue())
+
+    writers["model.zip"] = zip_
+    Candidates(run).save(n, writers)
+
+
+def _select(cfg: TrainConfig, run: Path) -> dict[str, Any]:
+    """:func:`train.trainers.selection.select_policy` over the run's SB3 candidates."""
+    cands = Candidates(run)
+    scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+
+    def controller(n: int) -> PolicyController:
+        norm = cands.path(n, "vecnormalize.npz")
+        return PolicyController.from_files(cfg, cands.path(n), norm if norm.exists() else None, name=f"step {n}")
+
+    return select_policy(run, cfg, scenario, controller,
+                         lambda n: copy_candidate(run, n, ("policy.pt", "vecnormalize.npz", "model.zip")))
 
 
 def _save_state(model, path: Path) -> None:
@@ -207,14 +243,18 @@ class _Evaluate(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._next = (self.model.num_timesteps // self.freq + 1) * self.freq if self.freq else None
-        if self.freq and self.cfg.policy.residual and self.model.num_timesteps == 0 and not self.log.history:
-            # a residual policy starts as its base (near-zero correction): evaluated at timestep 0
-            # the base enters the best-model selection, so the kept best_policy.pt is never worse
-            # than the base on this evaluation (PPO fine-tuning can degrade it: docs/ppo_p2_drift.md)
+        initialised = self.cfg.policy.residual or self.cfg.pretrain is not None or self.cfg.anchor is not None
+        if self.freq and initialised and self.model.num_timesteps == 0 and not self.log.history:
+            # a residual policy starts as its base (near-zero correction), a cloned or anchored one as
+            # its teacher: evaluated at timestep 0 the initial policy is in the log and enters the
+            # best-model selection, so the kept best_policy.pt is never worse than it on this
+            # evaluation (PPO fine-tuning can degrade it: docs/ppo_p2_drift.md)
             out = self.evaluate()
             self.logger.dump(0)
             h = out["hvu_survival"]
-            tqdm.write(f"timestep 0 (the residual's base {self.cfg.policy.residual!r}, before training): HVU survival "
+            what = (f"the residual's base {self.cfg.policy.residual!r}" if self.cfg.policy.residual
+                    else "the initialised policy")
+            tqdm.write(f"timestep 0 ({what}, before training): HVU survival "
                        f"{h['mean']:.3f} [{h['lo']:.3f}, {h['hi']:.3f}] over {out['runs']} runs", file=sys.stderr)
 
     def evaluate(self, final: bool = False) -> dict[str, Any]:
@@ -223,15 +263,19 @@ class _Evaluate(BaseCallback):
                                 k_defenders=self.cfg.env.k_defenders, obs_clip=self.cfg.env.obs_clip,
                                 action_repeat=self.cfg.env.action_repeat,
                                 obs_rms=venv.obs_rms if venv is not None and venv.norm_obs else None,
-                                clip_obs=self.cfg.normalize.clip_obs, residual=self.cfg.policy.residual)
+                                clip_obs=self.cfg.normalize.clip_obs, residual=self.cfg.policy.residual,
+                                critic_state=self.cfg.policy.critic_policy)
         res = evaluate_training(ctrl, self.cfg, self.scenario)
         n = int(self.model.num_timesteps)  # the model's count (the callback's is set only inside learn())
         sc = self.scenario
         per_step = sc.n_defenders if self.cfg.layout == "shared" else 1  # slots per engagement
         decision_s = (self.cfg.env.action_repeat or max(1, round(0.5 / sc.dt))) * sc.dt
-        return self.log.record(res, n, final, lambda: _save_pair(self.model, venv, self.run, "best_"),
-                               self.logger.record, train_wall_s=time.perf_counter() - self._t0,
-                               engagement_seconds=n / per_step * decision_s)
+        out = self.log.record(res, n, final, lambda: _save_pair(self.model, venv, self.run, "best_"),
+                              self.logger.record, train_wall_s=time.perf_counter() - self._t0,
+                              engagement_seconds=n / per_step * decision_s)
+        if self.cfg.select is not None:  # the policy just evaluated is a candidate of the final selection
+            save_candidate(self.model, venv, self.run, n)
+        return out
 
     def final(self) -> dict[str, Any]:
         """The final evaluation; one already recorded at this timestep (a kill came after it) is reused."""
@@ -242,6 +286,106 @@ class _Evaluate(BaseCallback):
             self.evaluate()
             self._next += self.freq
         return True
+
+
+class ValueNormUpdate(BaseCallback):
+    """Folds each rollout's returns into the value normalisation of a
+    :class:`agents.central_critic.CentralCriticPolicy` (after SB3 computed them, before the update)."""
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.model.policy.value_net.update(self.model.rollout_buffer.returns)
+
+
+class TeacherLabels(VecEnvWrapper):
+    """Records a teacher's action (in the policy's units: the residual base subtracted) for every slot
+    at every decision, for :class:`AnchorPenalty`. Wraps the raw VecEnv (below the residual wrapper)."""
+
+    def __init__(self, venv, teacher: str, residual: ResidualVecEnv | None = None) -> None:
+        super().__init__(venv)
+        from agents import resolve_controller
+
+        self.sim = venv.simulator
+        self.teacher = resolve_controller(teacher, self.sim.scenario)
+        self.residual = residual
+        self._u_max = self.sim.scenario.defender_max_accel
+        self.labels: list[np.ndarray] = []
+
+    def label(self) -> np.ndarray:
+        a = (self.teacher(self.sim.state) / self._u_max).clamp(-1, 1).to(torch.float32)
+        act = a.reshape(self.num_envs, -1).numpy()
+        return act - self.residual.base_actions() if self.residual is not None else act
+
+    def reset(self):
+        obs = self.venv.reset()
+        if hasattr(self.teacher, "reset"):
+            self.teacher.reset(self.sim)
+        return obs
+
+    def step_async(self, actions):
+        self.labels.append(self.label())
+        self.venv.step_async(actions)
+
+    def step_wait(self):
+        return self.venv.step_wait()
+
+
+class AnchorPenalty(BaseCallback):
+    """The decaying BC penalty of ``anchor:`` (:class:`train.config.AnchorSection`): after each PPO
+    update (at the start of the next rollout) ``epochs`` passes of ``coef(t) * MSE(actor mean,
+    teacher label)`` over the last rollout's living slots. Logs ``anchor/coef`` and ``anchor/mse``."""
+
+    def __init__(self, cfg: TrainConfig, labels: TeacherLabels) -> None:
+        super().__init__()
+        self.cfg, self.labels = cfg, labels
+        self._pending: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._opt = None
+
+    def coef(self) -> float:
+        a = self.cfg.anchor
+        return a.coef * max(0.0, 1.0 - self.model.num_timesteps / a.decay_timesteps)
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buf = self.model.rollout_buffer
+        n = buf.buffer_size
+        lab = np.stack(self.labels.labels[-n:])  # (n_steps, n_envs, act)
+        self.labels.labels.clear()
+        obs = torch.as_tensor(buf.observations.reshape(n * buf.n_envs, -1), dtype=torch.float32)
+        y = torch.as_tensor(lab.reshape(n * buf.n_envs, -1), dtype=torch.float32)
+        keep = obs.abs().sum(-1) > 0  # the absorbing dead observation is all zeros
+        self._pending = (obs[keep], y[keep])
+
+    def _on_rollout_start(self) -> None:  # after the PPO update of the last rollout
+        if self._pending is None:
+            return
+        x, y = self._pending
+        self._pending = None
+        c = self.coef()
+        if c <= 0 or len(x) == 0:
+            return
+        pol = self.model.policy
+        if self._opt is None:
+            params = [p for p in pol.parameters() if p.requires_grad]
+            self._opt = torch.optim.Adam(params, lr=float(self.model.lr_schedule(1.0)))
+        g = torch.Generator().manual_seed(self.cfg.seed + int(self.model.num_timesteps))
+        bs = self.cfg.anchor.batch_size
+        for _ in range(self.cfg.anchor.epochs):
+            perm = torch.randperm(len(x), generator=g)
+            for i in range(0, len(x), bs):
+                idx = perm[i : i + bs]
+                loss = c * torch.nn.functional.mse_loss(_actor_actions(self.model, x[idx]), y[idx])
+                self._opt.zero_grad()
+                loss.backward()
+                self._opt.step()
+        with torch.no_grad():
+            mse = float(torch.nn.functional.mse_loss(_actor_actions(self.model, x), y))
+        self.logger.record("anchor/coef", c)
+        self.logger.record("anchor/mse", mse)
 
 
 class _Stop(BaseCallback):
@@ -301,10 +445,23 @@ class ResidualVecEnv(VecEnvWrapper):
 
 
 # -- model ------------------------------------------------------------------------------------------
+def _find(venv, cls):
+    """The wrapper of type ``cls`` in the chain of ``venv`` (or None)."""
+    while venv is not None:
+        if isinstance(venv, cls):
+            return venv
+        venv = getattr(venv, "venv", None)
+    return None
+
+
 def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
-    venv = make_vec_env(n_envs=cfg.n_envs, layout=cfg.layout, seed=cfg.seed, **cfg.env_kwargs())
+    venv = make_vec_env(n_envs=cfg.n_envs, layout=cfg.layout, seed=cfg.seed, critic_state=cfg.policy.critic_policy,
+                        **cfg.env_kwargs())
+    residual = None
     if cfg.policy.residual:
-        venv = ResidualVecEnv(venv, cfg.policy.residual)
+        venv = residual = ResidualVecEnv(venv, cfg.policy.residual)
+    if cfg.anchor is not None:  # the teacher labels each decision before the residual adds its base
+        venv = TeacherLabels(venv, cfg.anchor.controller, residual)
     venv = VecMonitor(venv)
     gamma = cfg.algo_kwargs.get("gamma", 0.99)
     if norm_from is not None:
@@ -326,7 +483,8 @@ def _make_env(cfg: TrainConfig, norm_from: Path | None = None):
 
 def build_model(cfg: TrainConfig, venv, tensorboard_log: str | None):
     cls = algo_class(cfg.algo)
-    model = cls("MlpPolicy", venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
+    policy = sb3_policy_class(cfg) if cfg.policy.critic_policy else "MlpPolicy"
+    model = cls(policy, venv, seed=cfg.seed, verbose=0, tensorboard_log=tensorboard_log,
                 policy_kwargs=sb3_policy_kwargs(cfg), device=cfg.device, **cfg.algo_kwargs)
     if cfg.policy.residual:
         zero_action_layer(model)
@@ -456,9 +614,14 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
         checkpointer = _Checkpoint(series, cfg.checkpoint.freq)
         if resume:
             series.discard_after(start)
+            Candidates(run).discard_after(start)
             purge_tensorboard(run / "tb", start + 1)  # what was logged at the checkpoint's step stays
         stop = StopRequest("training")
         callbacks = [evaluator, checkpointer, _Stop(stop, checkpointer)]
+        if cfg.policy.value_norm:
+            callbacks.append(ValueNormUpdate())
+        if cfg.anchor is not None:
+            callbacks.append(AnchorPenalty(cfg, _find(venv, TeacherLabels)))
         if progress:
             callbacks.insert(0, _Progress(cfg.total_timesteps, start))
         t0 = time.perf_counter()
@@ -483,12 +646,15 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
             for name in ("policy.pt", "vecnormalize.npz", "model.zip"):
                 if (run / name).exists():
                     shutil.copy(run / name, run / f"best_{name}")
+        selection = _select(cfg, run) if cfg.select is not None else None
         result = {
             "name": cfg.name, "algo": cfg.algo, "layout": cfg.layout, "scenario": cfg.scenario,
             "timesteps": int(model.num_timesteps), "wall_s_this_session": wall,
             "final_eval": final, "best_eval_hvu_survival": evaluator.best,
             "resumed_from": ckpt["timesteps"] if ckpt else None,
         }
+        if selection is not None:
+            result["selected_step"], result["selection_reason"] = selection["selected_step"], selection["reason"]
         write_json(run / "results.json", result)
     finally:
         if venv is not None:
