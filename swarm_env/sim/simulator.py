@@ -665,6 +665,7 @@ def max_coordinate(dtype: torch.dtype) -> float:
 
 def _check_values(name: str, v: torch.Tensor) -> None:
     """Positions or velocities given by a user: finite, and within :func:`max_coordinate`."""
+    v = v.detach()
     if not torch.isfinite(v).all():
         raise ValueError(f"{name}: contains NaN or infinite values")
     if v.numel() and float(v.abs().max()) > max_coordinate(v.dtype):

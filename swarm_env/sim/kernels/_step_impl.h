@@ -462,7 +462,9 @@ static void SFN(fwd_job)(SFN(SJob) *jb) {
                 for (int64_t i = 0; i < n; i++) x1.qa[i] = x1.aa[i];
                 for (int64_t j = 0; j < m; j++) x1.qd[j] = x1.ad[j];
                 x1.sc[0] = x1.sc[3];
-                x1.sc[1] = x1.sc[3] != 0 ? (REAL)0 : SFN(neg_inf)();
+                /* log Q0: the HVU's conditional survival along the realised path (its factors whatever
+                 * its own draw: it is static and shoots nobody), as in physics.advance */
+                x1.sc[1] = c.sc[1] + c.sc[2];
             } else {
                 for (int64_t i = 0; i < n; i++) x1.qa[i] = c.qa[i] * EXPL((mode == 3 && c.aa[i] == 0) ? (REAL)0 : c.la[i]);
                 for (int64_t j = 0; j < m; j++) x1.qd[j] = c.qd[j] * EXPL((mode == 3 && c.ad[j] == 0) ? (REAL)0 : c.ld[j]);
@@ -637,7 +639,8 @@ static void SFN(bwd_job)(SFN(SJob) *jb) {
             } else {
                 for (int64_t i = 0; i < n; i++) gla[i] = gqa[i] = 0;
                 for (int64_t j = 0; j < m; j++) gld[j] = gqd[j] = 0;
-                glh = gq0 = glq0 = 0;
+                glh = glq0; /* log Q0' = log Q0 + lh (the flag q0 carries no gradient) */
+                gq0 = 0;
             }
             /* (g) drift and first half kick: x' = x + dt v_half (alive), v_half = v + dt/2 sat(F - b v) */
             for (int64_t i = 0; i < n; i++) {
