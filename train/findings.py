@@ -20,7 +20,8 @@ import torch
 
 from swarm_env import Scenario
 
-__all__ = ["plan_strength_markdown", "plan_strength_sweep", "plot_plan_strength"]
+__all__ = ["fly_p0", "paired_markdown", "paired_summary", "plan_strength_markdown", "plan_strength_sweep",
+           "plot_plan_strength"]
 
 MODES = ("P0", "P1", "P2", "P3")
 # overlapping curves stay distinguishable: colour, line style and marker per model
@@ -106,3 +107,64 @@ def plot_plan_strength(rows: list[dict[str, Any]], path: str | Path, title: str)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# -- plans flown in P0 on common draws: paired comparisons (issue 26) ----------------------------
+def fly_p0(trajectory, scenario: Scenario, runs: int, seed: int, layout_seed: int = 0,
+           attacker_layouts: list[int] | None = None, dtype: torch.dtype = torch.float32) -> np.ndarray:
+    """(L * runs,) bool: the HVU alive at t_f in each P0 realisation of an open-loop plan.
+
+    Realisation ``l * runs + r`` starts from attacker layout l (``attacker_layouts``, default the
+    one layout of ``layout_seed``) against ``layout_seed``'s defenders, and its draws are keyed by
+    ``(seed, l * runs + r)``: two plans flown with the same arguments see the same draws (common
+    random numbers), so their difference is paired.
+    """
+    from swarm_env import Simulator, layout_set
+
+    sc = scenario.replace(mode="P0")
+    layouts = [layout_seed] if attacker_layouts is None else list(attacker_layouts)
+    att, dfd = layout_set(sc, layout_seed, layouts, runs, dtype=dtype)
+    if not np.allclose(trajectory.initial_position.numpy(), dfd.double().numpy(), atol=1e-6):
+        raise ValueError(f"the plan starts elsewhere than layout {layout_seed}'s defenders: fly it on its own layout seed")
+    sim = Simulator(sc, batch_size=len(layouts) * runs, seed=seed, dtype=dtype)
+    sim.reset(attacker_pos=att, defender_pos=dfd)
+    grid = trajectory.on_grid(sc.dt, sc.n_steps).to(dtype)
+    with torch.no_grad():
+        h = sim.rollout(defender_pos=grid)
+    return h.final.hvu_alive.cpu().numpy().astype(bool)
+
+
+def paired_summary(outcomes: dict[str, np.ndarray], clusters: int = 1, z: float = 1.959964) -> dict[str, Any]:
+    """Survival of each plan (Wilson 95 %) and every pairwise difference (row minus column) with a
+    normal 95 % interval of the paired mean difference; with ``clusters`` L > 1 (L layouts of
+    equal size) the standard error is that of the L per-layout mean differences (the draws of one
+    layout are not independent of its layout)."""
+    from swarm_env.sim.stats import wilson_interval
+
+    names = list(outcomes)
+    out: dict[str, Any] = dict(plans={}, differences={})
+    for n in names:
+        a = outcomes[n].astype(float)
+        lo, hi = wilson_interval(float(a.sum()), len(a))
+        out["plans"][n] = dict(survival=float(a.mean()), lo=lo, hi=hi, runs=len(a))
+    for i, n in enumerate(names):
+        for m in names[i + 1:]:
+            d = outcomes[n].astype(float) - outcomes[m].astype(float)
+            per = d.reshape(clusters, -1).mean(1) if clusters > 1 else d
+            se = float(per.std(ddof=1) / np.sqrt(len(per)))
+            out["differences"][f"{n} - {m}"] = dict(mean=float(d.mean()), lo=float(d.mean() - z * se),
+                                                     hi=float(d.mean() + z * se), se=se)
+    return out
+
+
+def paired_markdown(summary: dict[str, Any], reference: list[str]) -> str:
+    """The survival table and the differences of every plan against the ``reference`` plans."""
+    L = ["| plan | P0 HVU survival [95 %] | runs |", "|---|---|---|"]
+    for n, r in summary["plans"].items():
+        L.append(f"| {n} | {r['survival']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}] | {r['runs']} |")
+    L += ["", "| paired difference | mean [95 %] |", "|---|---|"]
+    for k, r in summary["differences"].items():
+        a, b = k.split(" - ")
+        if b in reference or a in reference:
+            L.append(f"| {k} | {r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}] |")
+    return "\n".join(L)

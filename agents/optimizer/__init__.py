@@ -27,7 +27,8 @@ computed in log space too, keeps a gradient that points the defenders at the swa
 far from it, where sum Q^A is flat: MODEL.md's "drift away from the fight". ``hazard`` is the
 previous objective, kept for comparison (``swarm optimize --objective hazard``).
 
-The same optimiser serves three callers. ``swarm optimize``: one plan for one layout. Robust
+The same optimiser serves three callers. ``swarm optimize``: one plan for one layout, its iterates validated in P0 (the best under P0 is
+returned: :mod:`.p0`; ``mode="P0"`` optimises E_P0[HVU survival] itself). Robust
 plans (``layouts = K``): one plan for the mean over K sampled attacker layouts (the defenders'
 deployment is ours and fixed), the uncertain-parameter formulation of Walton et al. (Sensors
 2022), using the batch dimension of the simulator. Receding-horizon re-planning
@@ -57,7 +58,7 @@ bound. The best iterate over all starts is returned.
 Precision: float32 by default (the hazards are accumulated as logs, which float32 holds to ~1e-6
 relative); float64 is available (the finite-difference tests use it).
 
-Modules: :mod:`.projection` (the feasible set and the projection onto it), :mod:`.objective`
+Modules: :mod:`.p0` (P0 validation of iterates and the P0 objective), :mod:`.projection` (the feasible set and the projection onto it), :mod:`.objective`
 (J and its gradient through the simulator), :mod:`.loop` (projected Adam, the one loop),
 :mod:`.guesses` (the heuristic starts) and :mod:`.run` (the settings, checkpoints, and the runs of
 ``swarm optimize`` and of the per-layout baselines). Every name below is importable from here.
@@ -73,10 +74,12 @@ from .objective import (
     log_hazard_objective,
     log_hazard_terms,
 )
+from .p0 import P0_OBJECTIVE_SEED, P0_VALIDATION_SEED, P0Objective, P0Validator, p0_paths
 from .projection import TrajectoryProjection
 from .run import (
     OptimizeConfig,
     OptimizeResult,
+    TimeLimitReached,
     build_objective,
     load_checkpoint,
     optimize_layouts,
@@ -87,9 +90,14 @@ from .run import (
 __all__ = [
     "DEFAULT_W_ATTACKERS",
     "OBJECTIVES",
+    "P0_OBJECTIVE_SEED",
+    "P0_VALIDATION_SEED",
     "AdamState",
     "OptimizeConfig",
     "OptimizeResult",
+    "P0Objective",
+    "P0Validator",
+    "TimeLimitReached",
     "TrajectoryObjective",
     "TrajectoryProjection",
     "adam_iterations",
@@ -103,6 +111,7 @@ __all__ = [
     "log_hazard_terms",
     "optimize_layouts",
     "optimize_trajectories",
+    "p0_paths",
     "rejection_margin",
     "save_checkpoint",
 ]

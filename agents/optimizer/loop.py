@@ -65,7 +65,7 @@ def rejection_margin(best: np.ndarray) -> np.ndarray:
 
 def adam_iterations(obj: TrajectoryObjective, st: AdamState, total: int, lr: float, lr_final: float,
                     stop: Callable[[], bool] | None = None, on_iteration: Callable[[AdamState, float, dict], None] | None = None,
-                    ) -> AdamState:
+                    inspect: Callable[[int, np.ndarray, np.ndarray, list[dict]], None] | None = None) -> AdamState:
     """Projected Adam on ``obj`` from ``st`` until ``st.it == total`` (or ``stop()``): the one loop.
 
     Each iteration: J and dJ/dx of every problem by one batched rollout with autograd, Adam's
@@ -75,6 +75,8 @@ def adam_iterations(obj: TrajectoryObjective, st: AdamState, total: int, lr: flo
     Safeguard: a problem whose iterate lands more than :func:`rejection_margin` above its best
     goes back to its best iterate with its first moment cleared and its step halved (the
     landscape of log-hazards has cliffs where an attacker slips through).
+    ``inspect(it, x, losses, infos)`` sees every evaluated iterate before it moves (and the last
+    one): the P0 validation of :func:`agents.optimizer.optimize_trajectories` hooks in here.
     """
     b1, b2, eps = 0.9, 0.999, 1e-12
     axes = tuple(range(-3, 0))  # a plan's axes (M, n - 1, 3): the normalisation is per problem
@@ -84,6 +86,8 @@ def adam_iterations(obj: TrajectoryObjective, st: AdamState, total: int, lr: flo
         if not np.all(np.isfinite(losses)) or not np.all(np.isfinite(g)):
             raise FloatingPointError(f"non-finite objective or gradient at iteration {it}")
         st.offer(st.x, losses, infos, it, obj.shared)
+        if inspect is not None:
+            inspect(it, st.x, losses, infos)
         reject = losses > st.best_loss + rejection_margin(st.best_loss)  # (P,)
         st.m = b1 * st.m + (1 - b1) * g
         st.v = b2 * st.v + (1 - b2) * g * g
@@ -106,5 +110,7 @@ def adam_iterations(obj: TrajectoryObjective, st: AdamState, total: int, lr: flo
             on_iteration(st, float(losses.sum()), infos[0])
     losses, _, infos = obj.evaluate(st.x)
     st.offer(st.x, losses, infos, st.it, obj.shared)
+    if inspect is not None:
+        inspect(st.it, st.x, losses, infos)
     return st
 

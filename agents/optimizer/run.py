@@ -19,9 +19,10 @@ from ..bernstein import BernsteinTrajectory
 from .guesses import best_guess
 from .loop import AdamState, adam_iterations
 from .objective import OBJECTIVES, TrajectoryObjective, check_dtype
+from .p0 import P0Objective, P0Validator
 
-__all__ = ["OptimizeConfig", "OptimizeResult", "build_objective", "load_checkpoint", "optimize_layouts",
-           "optimize_trajectories", "save_checkpoint"]
+__all__ = ["START_KINDS", "OptimizeConfig", "OptimizeResult", "TimeLimitReached", "build_objective", "init_free",
+           "load_checkpoint", "optimize_layouts", "optimize_trajectories", "save_checkpoint"]
 
 
 def optimize_layouts(scenario: Scenario | str, attacker_layouts: Sequence[int], *, mode: str = "P2",
@@ -58,13 +59,23 @@ def optimize_layouts(scenario: Scenario | str, attacker_layouts: Sequence[int], 
 # -- the optimiser -------------------------------------------------------------------------------
 @dataclass
 class OptimizeConfig:
-    """Settings of :func:`optimize_trajectories` (all written to the run folder)."""
+    """Settings of :func:`optimize_trajectories` (all written to the run folder).
+
+    ``mode``: P1, P2 or P3 (the deterministic models, autograd through the simulator), or P0
+    (the plan optimised for E_P0[HVU survival] directly, :class:`~agents.optimizer.p0.P0Objective`,
+    ``p0_runs`` realisations per layout; usually started from a P2 plan, ``starts=("init",)``
+    with ``init`` its trajectory file).
+    ``p0_select_every`` k > 0: every k-th iterate (and each start's last and model-best iterate)
+    is flown in P0 on ``p0_select_runs`` validation draws per layout (the seed
+    :data:`~agents.optimizer.p0.P0_VALIDATION_SEED`, the same draws for every iterate) and the
+    run returns the iterate of the highest P0 survival; 0: the model's best iterate is returned.
+    """
 
     scenario: str = "paper_100v25"
     mode: str = "P2"
     order: int = 15
     layout_seed: int = 0
-    iters: int = 100  # Adam iterations from the heuristic start
+    iters: int = 100  # Adam iterations from the heuristic (or init) start
     stationary_iters: int = 10  # Adam iterations from the stationary start
     starts: tuple[str, ...] = ("heuristic", "stationary")
     lr: float = 0.3  # initial step in position units (cosine decay to lr_final)
@@ -75,17 +86,25 @@ class OptimizeConfig:
     layouts: int = 1  # K > 1: one robust plan for K attacker layouts (training_layout_seeds)
     dtype: str = "float32"
     checkpoint_every: int = 5
-    time_limit: float | None = None  # seconds for the whole run (iterations stop, results are written)
+    time_limit: float | None = None  # a safety stop (seconds): the run checkpoints and fails loudly
     overrides: dict[str, Any] = field(default_factory=dict)  # scenario field overrides
+    p0_select_every: int = 5  # 0: off; k: validate every k-th iterate in P0, return the best
+    p0_select_runs: int = 200  # validation draws per layout
+    p0_runs: int = 32  # mode P0: realisations per layout of the objective's sample
+    p0_resample_every: int = 0  # mode P0: new draws every this many iterations (0: one fixed sample)
+    init: str | None = None  # a trajectory file (swarm optimize's trajectory.npz): the "init" start
 
     def __post_init__(self) -> None:
         self.starts = tuple(self.starts)
-        for name in ("order", "layout_seed", "iters", "stationary_iters", "layouts", "checkpoint_every"):
+        ints = ("order", "layout_seed", "iters", "stationary_iters", "layouts", "checkpoint_every", "p0_select_every",
+                "p0_select_runs", "p0_runs", "p0_resample_every")
+        for name in ints:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise ValueError(f"{name} must be an integer, got {v!r}")
         for name, lo in (("iters", 0), ("stationary_iters", 0), ("layout_seed", 0), ("layouts", 1),
-                         ("checkpoint_every", 1), ("order", 3)):
+                         ("checkpoint_every", 1), ("order", 3), ("p0_select_every", 0), ("p0_select_runs", 2),
+                         ("p0_runs", 2), ("p0_resample_every", 0)):
             if getattr(self, name) < lo:
                 raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)!r}")
         for name in ("lr", "lr_final"):
@@ -101,18 +120,27 @@ class OptimizeConfig:
             if w is not None and not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {w!r}")
         if not self.starts:
-            raise ValueError("starts: give at least one of 'heuristic', 'stationary'")
-        bad = [s for s in self.starts if s not in ("heuristic", "stationary")]
+            raise ValueError("starts: give at least one of 'heuristic', 'stationary', 'init'")
+        bad = [s for s in self.starts if s not in START_KINDS]
         if bad:
-            raise ValueError(f"starts: unknown start(s) {bad}: use 'heuristic' and/or 'stationary'")
+            raise ValueError(f"starts: unknown start(s) {bad}: use 'heuristic', 'stationary' and/or 'init'")
+        if ("init" in self.starts) != (self.init is not None):
+            raise ValueError("init: the 'init' start needs init=<trajectory file>, and init needs 'init' in starts")
         check_dtype(self.dtype)
-        if self.mode not in ("P1", "P2", "P3"):
-            raise ValueError(f"mode must be P1, P2 or P3 for gradient-based optimisation, got {self.mode!r}")
+        if self.mode not in ("P0", "P1", "P2", "P3"):
+            raise ValueError(f"mode must be P1, P2, P3 (autograd) or P0 (the Monte Carlo objective), got {self.mode!r}")
 
     def problem(self) -> dict[str, Any]:
         """The fields that define the problem and its iterates (what a checkpoint must match)."""
         skip = {"checkpoint_every", "time_limit"}
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k not in skip}
+
+
+START_KINDS = ("heuristic", "stationary", "init")
+
+
+class TimeLimitReached(RuntimeError):
+    """The safety time limit stopped a run before its iteration budget (the run is checkpointed)."""
 
 
 @dataclass
@@ -124,16 +152,39 @@ class OptimizeResult:
     history: list[dict[str, Any]]
     objective: TrajectoryObjective
     wall_s: float
+    selection: dict[str, Any] | None = None  # the P0 validation: rows, chosen, model_best (x, info)
 
 
-def build_objective(cfg: OptimizeConfig) -> TrajectoryObjective:
-    """The objective ``cfg`` describes (robust over ``cfg.layouts`` attacker layouts when K > 1)."""
+def build_objective(cfg: OptimizeConfig) -> TrajectoryObjective | P0Objective:
+    """The objective ``cfg`` describes (robust over ``cfg.layouts`` attacker layouts when K > 1);
+    in mode P0 the :class:`P0Objective` on the geometry of the P2 objective."""
     sc = load_scenario(cfg.scenario, **cfg.overrides)
     layouts = None
     if cfg.layouts > 1:  # the nominal layout and K - 1 sampled ones (never the held-out seeds)
         layouts = [cfg.layout_seed, *training_layout_seeds(cfg.layouts - 1, offset=cfg.layout_seed)]
-    return TrajectoryObjective(sc, cfg.mode, cfg.layout_seed, cfg.order, cfg.dtype, cfg.w_attackers, cfg.w_defenders,
-                               cfg.objective, attacker_layouts=layouts, shared=True)
+    base = TrajectoryObjective(sc, "P2" if cfg.mode == "P0" else cfg.mode, cfg.layout_seed, cfg.order, cfg.dtype,
+                               cfg.w_attackers, cfg.w_defenders, cfg.objective, attacker_layouts=layouts, shared=True)
+    if cfg.mode == "P0":
+        return P0Objective(base, cfg.p0_runs, resample_every=cfg.p0_resample_every)
+    return base
+
+
+def _geometry(obj: TrajectoryObjective | P0Objective) -> TrajectoryObjective:
+    return obj.base if isinstance(obj, P0Objective) else obj
+
+
+def init_free(obj: TrajectoryObjective | P0Objective, path: str | Path) -> np.ndarray:
+    """The free control points of the plan in ``path`` (a trajectory file), checked against ``obj``."""
+    traj = BernsteinTrajectory.load(path)
+    c = traj.control_points.double().numpy()
+    want = (obj.scenario.n_defenders, obj.order + 1, 3)
+    if c.shape != want:
+        raise ValueError(f"init: {path} has control points {c.shape}, this problem needs {want} "
+                         f"(order {obj.order}, {obj.scenario.n_defenders} defenders): use --order {c.shape[1] - 1}")
+    if not np.allclose(c[:, :2], obj.fixed, atol=1e-6):
+        raise ValueError(f"init: {path} starts elsewhere than this problem's defenders (layout seed "
+                         f"{obj.layout_seed}): optimise it with the layout seed it was made for")
+    return obj.projection(c[:, 2:].copy())
 
 
 # -- checkpoints: tensors, JSON-like values, loaded with weights_only=True (no code runs) ----------
@@ -199,16 +250,30 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
                           progress: bool = True, log: Callable[[str], None] | None = None) -> OptimizeResult:
     """Projected Adam over the free control points from each start; the best iterate wins.
 
+    "Best": the highest P0 survival on the validation draws when ``cfg.p0_select_every`` > 0
+    (the iterates validated: every k-th, and each start's last and model-best), else the lowest
+    objective. The result's ``selection`` keeps every validated iterate's objective and P0
+    survival, and the model-best iterate.
+
     Args:
         cfg: the settings.
-        checkpoint: file to write the optimiser state to every ``cfg.checkpoint_every`` iterations
-            (torch tensors and plain values, read back with ``weights_only=True``).
-        resume: continue from ``checkpoint`` when it exists; a checkpoint made for another problem
-            (scenario, overrides, mode, order, objective, weights, layouts, starts, budgets) is
-            refused with the differing fields named.
+        checkpoint: file to write the optimiser state to every ``cfg.checkpoint_every`` iterations,
+            at the end of every start, and on an interrupt (torch tensors and plain values, read
+            back with ``weights_only=True``).
+        resume: continue from ``checkpoint``; a missing checkpoint is an error (nothing to resume),
+            one made for another problem (scenario, overrides, mode, order, objective, weights,
+            layouts, starts, budgets, P0 settings) is refused with the differing fields named.
         progress: show a tqdm bar with the objective and 1 - Q_0(t_f).
         log: where to send one-line messages (default: nothing).
+
+    Interrupts: SIGINT (Ctrl-C) stops at the next iteration boundary, writes the checkpoint and
+    raises KeyboardInterrupt (a second Ctrl-C interrupts at once, and still writes the state of the
+    last completed iteration). ``cfg.time_limit`` is a safety stop: the run is checkpointed and
+    :class:`TimeLimitReached` is raised (results that depend on the machine's speed are not written).
     """
+    import signal
+    import threading
+
     from tqdm.auto import tqdm
 
     say = log or (lambda s: None)
@@ -218,12 +283,16 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
     problem = {**cfg.problem(), "scenario_resolved": obj.scenario.to_dict()}
 
     state: dict[str, Any] = dict(start_idx=0, adam=None, best=None, starts=[], history=[], elapsed=0.0,
-                                 start_label="", start_info=None)
+                                 start_label="", start_info=None, p0_rows=[], p0_best=None)
     ckpt = Path(checkpoint) if checkpoint is not None else None
-    if resume and ckpt is not None and ckpt.exists():
-        state = load_checkpoint(ckpt, problem)
+    if resume:
+        if ckpt is None or not ckpt.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt} (nothing to resume): run without --resume to "
+                                    "start afresh")
+        state = {**state, **load_checkpoint(ckpt, problem)}
         say(f"resumed from {ckpt}: start {state['start_idx']}, iteration {(state['adam'] or {}).get('it', 0)}")
     elapsed0 = float(state.get("elapsed", 0.0))
+    validator = P0Validator(_geometry(obj), cfg.p0_select_runs) if cfg.p0_select_every > 0 else None
 
     def save_ckpt() -> None:
         if ckpt is not None:
@@ -233,55 +302,122 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
     def out_of_time() -> bool:
         return cfg.time_limit is not None and elapsed0 + time.perf_counter() - t_start > cfg.time_limit
 
-    while state["start_idx"] < len(cfg.starts):
-        start = cfg.starts[state["start_idx"]]
-        total = cfg.iters if start != "stationary" else cfg.stationary_iters
-        if state["adam"] is None:  # fresh start
-            if start == "stationary":
-                x0, label = proj(obj.stationary_free()), "stationary"
-            else:
-                x0, labels = best_guess(obj, say)
-                label = labels[0]
-            j0, _, info0 = obj.evaluate(x0)
-            state["adam"] = asdict(AdamState.start(x0, j0, info0))
-            state.update(start_label=label, start_info=info0[0])
-            say(f"start {start} ({label}): J = {j0[0]:.6g}, 1 - Q0 = {info0[0]['one_minus_q0']:.4g}")
-        st = AdamState(**state["adam"])
-        bar = tqdm(total=total, initial=st.it, desc=f"optimise [{start}]", disable=not progress, leave=True)
+    interrupted = {"flag": False}
 
-        def record(s: AdamState, loss: float, info: dict[str, float], start: str = start, bar: Any = bar) -> None:
-            state["history"].append(dict(start=start, it=s.it - 1, **info,
-                                         time=elapsed0 + time.perf_counter() - t_start))
-            bar.set_postfix(J=f"{loss:.5g}", one_minus_q0=f"{info['one_minus_q0']:.4g}")
-            bar.update(1)
-            if s.it % cfg.checkpoint_every == 0:
-                state["adam"] = asdict(s)
+    def stop() -> bool:
+        return interrupted["flag"] or out_of_time()
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        if interrupted["flag"]:
+            raise KeyboardInterrupt
+        interrupted["flag"] = True
+        say("interrupt: stopping at the next iteration boundary (Ctrl-C again to stop at once)")
+
+    def validate(start: str, it: int, x: np.ndarray, info: dict[str, float]) -> None:
+        if validator is None or interrupted["flag"] or any(r["start"] == start and r["it"] == it for r in state["p0_rows"]):
+            return
+        v = validator(x)
+        row = dict(start=start, it=int(it), objective=float(info["objective"]), one_minus_q0=float(info["one_minus_q0"]),
+                   p0_survival=v["survival"], p0_lo=v["lo"], p0_hi=v["hi"], p0_survival_rb=v["survival_rb"],
+                   p0_se_rb=v["se_rb"], p0_attackers_destroyed=v["attackers_destroyed"],
+                   p0_defenders_lost=v["defenders_lost"], p0_runs=v["runs"])
+        state["p0_rows"].append(row)
+        b = state["p0_best"]
+        # the highest P0 survival; a tie goes to the iterate the model ranks better
+        if b is None or (row["p0_survival_rb"], -row["objective"]) > (b["row"]["p0_survival_rb"], -b["row"]["objective"]):
+            state["p0_best"] = dict(x=np.array(x, dtype=np.float64), row=row, info=dict(info), start=start)
+
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        while state["start_idx"] < len(cfg.starts):
+            start = cfg.starts[state["start_idx"]]
+            total = cfg.stationary_iters if start == "stationary" else cfg.iters
+            if state["adam"] is None:  # fresh start
+                if start == "stationary":
+                    x0, label = proj(obj.stationary_free()), "stationary"
+                elif start == "init":
+                    x0, label = init_free(obj, cfg.init), f"init {cfg.init}"
+                else:
+                    x0, labels = best_guess(_geometry(obj), say)
+                    label = labels[0]
+                j0, _, info0 = obj.evaluate(x0)
+                state["adam"] = asdict(AdamState.start(x0, j0, info0))
+                state.update(start_label=label, start_info=info0[0])
+                say(f"start {start} ({label}): J = {j0[0]:.6g}, 1 - Q0 = {info0[0]['one_minus_q0']:.4g}")
+            st = AdamState(**state["adam"])
+            bar = tqdm(total=total, initial=st.it, desc=f"optimise [{start}]", disable=not progress, leave=True)
+
+            def record(s: AdamState, loss: float, info: dict[str, float], start: str = start, bar: Any = bar) -> None:
+                state["history"].append(dict(start=start, it=s.it - 1, **info,
+                                             time=elapsed0 + time.perf_counter() - t_start))
+                bar.set_postfix(J=f"{loss:.5g}", one_minus_q0=f"{info['one_minus_q0']:.4g}")
+                bar.update(1)
+                state["adam"] = asdict(s)  # the last completed iteration: what an interrupt saves
+                if s.it % cfg.checkpoint_every == 0:
+                    save_ckpt()
+
+            def inspect(it: int, x: np.ndarray, losses: np.ndarray, infos: list[dict], start: str = start,
+                        total: int = total) -> None:
+                if it % max(1, cfg.p0_select_every) == 0 or it >= total:
+                    validate(start, it, x, infos[0])
+
+            try:
+                st = adam_iterations(obj, st, total, cfg.lr, cfg.lr_final, stop=stop, on_iteration=record,
+                                     inspect=inspect)
+            except FloatingPointError as exc:
+                say(f"{exc}: stopping this start")
+            bar.close()
+            if interrupted["flag"]:
+                state["adam"] = asdict(st)
                 save_ckpt()
-
-        try:
-            st = adam_iterations(obj, st, total, cfg.lr, cfg.lr_final, stop=out_of_time, on_iteration=record)
-        except FloatingPointError as exc:
-            say(f"{exc}: stopping this start")
-        bar.close()
-        sb = dict(x=st.best_x, loss=float(st.best_loss[0]), info=st.best_info[0], it=int(st.best_it[0]))
-        state["starts"].append(dict(start=start, guess=state["start_label"], iterations=st.it,
-                                    initial=state["start_info"], best=sb["info"], best_iteration=sb["it"]))
-        if state["best"] is None or sb["loss"] < state["best"]["loss"]:
-            state["best"] = dict(sb, start=start)
-        say(f"start {start}: best J = {sb['loss']:.6g}, 1 - Q0 = {sb['info']['one_minus_q0']:.4g} "
-            f"(iteration {sb['it']})")
-        state.update(start_idx=state["start_idx"] + 1, adam=None)
-        save_ckpt()
-        if out_of_time():
-            say("time limit reached")
-            break
+                raise KeyboardInterrupt(f"interrupted at iteration {st.it} of start {start!r}: checkpoint "
+                                        f"{ckpt if ckpt is not None else '(none: no checkpoint file given)'}; "
+                                        "--resume continues")
+            if out_of_time():
+                state["adam"] = asdict(st)
+                save_ckpt()
+                raise TimeLimitReached(
+                    f"the safety time limit ({cfg.time_limit:g} s) stopped start {start!r} at iteration {st.it} of "
+                    f"{total}: results are only written for the full iteration budget (they would depend on this "
+                    f"machine's speed); --resume continues from {ckpt}, or raise the limit")
+            sb = dict(x=st.best_x, loss=float(st.best_loss[0]), info=st.best_info[0], it=int(st.best_it[0]))
+            validate(start, sb["it"], sb["x"], sb["info"])  # the model's choice is scored too
+            state["starts"].append(dict(start=start, guess=state["start_label"], iterations=st.it,
+                                        initial=state["start_info"], best=sb["info"], best_iteration=sb["it"]))
+            if state["best"] is None or sb["loss"] < state["best"]["loss"]:
+                state["best"] = dict(sb, start=start)
+            say(f"start {start}: best J = {sb['loss']:.6g}, 1 - Q0 = {sb['info']['one_minus_q0']:.4g} "
+                f"(iteration {sb['it']})")
+            state.update(start_idx=state["start_idx"] + 1, adam=None)
+            save_ckpt()
+    except KeyboardInterrupt:
+        if not interrupted["flag"]:  # interrupted inside an iteration: keep the last completed one
+            save_ckpt()
+        raise
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
 
     best = state["best"]
-    if best is None:
-        raise RuntimeError("the time limit ran out before the first start was evaluated: raise --time-limit")
+    selection = None
+    if validator is not None:
+        pb = state["p0_best"]
+        selection = dict(rows=state["p0_rows"], every=cfg.p0_select_every, runs=cfg.p0_select_runs,
+                         seed=validator.seed, chosen=dict(pb["row"]),
+                         model_best=dict(x=best["x"], start=best["start"], it=best["it"], info=best["info"]))
+        say(f"P0 selection: iteration {pb['row']['it']} of start {pb['start']} (P0 survival "
+            f"{pb['row']['p0_survival_rb']:.3f} on {validator.runs} validation draws per layout; the model's best, "
+            f"iteration {best['it']}, "
+            + next((f"{r['p0_survival_rb']:.3f}" for r in state["p0_rows"]
+                    if r["start"] == best["start"] and r["it"] == best["it"]), "n/a") + ")")
+        best = dict(x=pb["x"], loss=pb["row"]["objective"], info=pb["info"], start=pb["start"], it=pb["row"]["it"])
     assert proj.violation(best["x"]) <= 1e-9, "best iterate violates the acceleration bound"
-    traj = obj.trajectory(best["x"], objective_value=best["loss"], one_minus_q0=best["info"]["one_minus_q0"],
-                          start=best["start"], config=asdict(cfg))
+    meta = dict(objective_value=best["loss"], one_minus_q0=best["info"]["one_minus_q0"], start=best["start"],
+                iteration=best["it"], config=asdict(cfg))
+    if selection is not None:
+        meta["p0_validation"] = {k: v for k, v in selection["chosen"].items()}
+    traj = obj.trajectory(best["x"], **meta)
     return OptimizeResult(traj, best["x"], best["info"], state["starts"], state["history"], obj,
-                          elapsed0 + time.perf_counter() - t_start)
-
+                          elapsed0 + time.perf_counter() - t_start, selection)

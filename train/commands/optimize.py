@@ -4,7 +4,11 @@ Writes into ``--out``: ``trajectory.npz`` (control points, for ``swarm evaluate 
 ``results.json`` (objective, 1 - Q_0(t_f), per-start results, history, timings),
 ``trajectories.png`` (stationary against optimised, top view), ``survival.png`` (both in the
 optimisation mode), ``objective.png`` (objective against iteration), ``checkpoint.pt``
-(``--resume`` continues from it), plus the run folder files of :func:`train.runs.make_run_dir`.
+(``--resume`` continues from it; Ctrl-C writes it at the next iteration boundary), with
+``--p0-select-every`` > 0 (the default) ``p0_selection.csv`` / ``.json`` (each validated iterate's
+objective and P0 survival), ``p0_selection.png`` and ``trajectory_model_best.npz`` (the iterate the
+model itself ranks best; ``trajectory.npz`` is the best under P0), plus the run folder files of
+:func:`train.runs.make_run_dir`.
 """
 
 from __future__ import annotations
@@ -19,24 +23,33 @@ import torch
 
 from agents.optimizer import OBJECTIVES
 
-from ._args import add_no_progress, add_set, add_threads, load_scenario_set, parse_set
+from ._args import add_no_progress, add_set, add_threads, int_range, load_scenario_set, parse_set, positive_float
 
 NAME = "optimize"
-HELP = "optimise open-loop Bernstein defender trajectories (P1/P2/P3, autograd through the simulator)"
+HELP = ("optimise open-loop Bernstein defender trajectories (P1/P2/P3 by autograd through the simulator, P0 by "
+        "Monte Carlo), the iterates validated in P0")
 
 
 parse_overrides = parse_set  # ``--set`` items -> scenario field overrides (kept for reproduce)
 
+_count0 = int_range(0, 10_000_000, "count")
+_count2 = int_range(2, 10_000_000, "count")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper_100v25", help="scenario name or YAML path")
-    p.add_argument("--mode", default="P2", choices=["P1", "P2", "P3"], help="model optimised")
+    p.add_argument("--mode", default="P2", choices=["P0", "P1", "P2", "P3"],
+                   help="model optimised: P1/P2/P3 by autograd through the simulator, or P0 (E_P0[HVU survival] by "
+                        "sample-average approximation with a pathwise + score-function gradient; start it from a P2 "
+                        "plan: --starts init --init PLAN.npz)")
     p.add_argument("--order", type=int, default=15, help="Bernstein order n")
     p.add_argument("--out", required=True, help="run folder (holds checkpoint.pt: --resume continues from it)")
     p.add_argument("--layout-seed", type=int, default=0, help="seed of the one initial layout optimised for")
     p.add_argument("--iters", type=int, default=100, help="Adam iterations from the heuristic start")
     p.add_argument("--stationary-iters", type=int, default=10, help="Adam iterations from the stationary start")
-    p.add_argument("--starts", default="heuristic,stationary", help="comma-separated starts, in order")
+    p.add_argument("--starts", default="heuristic,stationary",
+                   help="comma-separated starts, in order: heuristic, stationary, init (needs --init)")
+    p.add_argument("--init", default=None, help="trajectory file (a trajectory.npz) the 'init' start begins from")
     p.add_argument("--lr", type=float, default=0.3, help="initial step (position units)")
     p.add_argument("--lr-final", type=float, default=0.03, help="final step (cosine decay)")
     p.add_argument("--objective", default="log_hazard", choices=list(OBJECTIVES),
@@ -50,7 +63,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="K > 1: one robust plan for the mean objective over K attacker layouts (the layout seed's "
                         "and K - 1 sampled training layouts; default 1)")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="precision (default float32)")
-    p.add_argument("--time-limit", type=float, default=None, help="seconds; stop iterating after this")
+    p.add_argument("--p0-select-every", type=_count0, default=5,
+                   help="validate every k-th iterate (and each start's last and model-best) in P0 on fixed validation "
+                        "draws (a seed no evaluation uses) and return the best under P0; 0: return the model's best "
+                        "(default 5)")
+    p.add_argument("--p0-select-runs", type=_count2, default=200, help="P0 validation draws per layout (default 200)")
+    p.add_argument("--p0-runs", type=_count2, default=32, help="--mode P0: realisations per layout of the sample (default 32)")
+    p.add_argument("--p0-resample-every", type=_count0, default=0,
+                   help="--mode P0: new draws every this many iterations (default 0: one fixed sample, SAA)")
+    p.add_argument("--time-limit", type=positive_float, default=None,
+                   help="safety stop in seconds: the run checkpoints and fails (exit 3) instead of writing results "
+                        "that would depend on the machine's speed; the iteration budgets are what stop a run")
     p.add_argument("--checkpoint-every", type=int, default=5, help="iterations between checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     add_set(p, dest="set")
@@ -128,24 +151,101 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
                          iters=args.iters, stationary_iters=args.stationary_iters,
                          starts=tuple(s.strip() for s in args.starts.split(",") if s.strip()), lr=args.lr,
                          lr_final=args.lr_final, objective=args.objective, w_attackers=args.w_attackers,
-                         w_defenders=args.w_defenders, layouts=args.layouts, dtype=args.dtype, checkpoint_every=args.checkpoint_every, time_limit=args.time_limit,
-                         overrides=overrides)
+                         w_defenders=args.w_defenders, layouts=args.layouts, dtype=args.dtype,
+                         checkpoint_every=args.checkpoint_every, time_limit=args.time_limit, overrides=overrides,
+                         p0_select_every=args.p0_select_every, p0_select_runs=args.p0_select_runs,
+                         p0_runs=args.p0_runs, p0_resample_every=args.p0_resample_every, init=args.init)
     out = Path(args.out)
     config = {"optimize": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
               "scenario": sc.to_dict()}
+    if args.resume and not (out / "checkpoint.pt").exists():
+        raise FileNotFoundError(f"--resume: {out} has no checkpoint.pt (nothing to resume): run without --resume to "
+                                "start afresh")
     make_run_dir(out, config, argv, seed=args.layout_seed)
+    args.on_interrupt = f"checkpoint in {out / 'checkpoint.pt'}: continue with the same command and --resume"
     res = optimize_trajectories(cfg, checkpoint=out / "checkpoint.pt", resume=args.resume,
                                 progress=not args.no_progress, log=lambda s: print(s, file=sys.stderr))
     res.trajectory.save(out / "trajectory.npz")
     figs = write_figures(res, out, title=f"{sc.name}: optimised in {args.mode} (order {args.order})")
     results = results_dict(res)
+    if res.selection is not None:
+        figs.update(write_selection(res, out))
+        results["p0_selection"] = {k: v for k, v in res.selection.items() if k not in ("rows", "model_best")}
+        results["p0_selection"]["model_best"] = dict(start=res.selection["model_best"]["start"],
+                                                     it=res.selection["model_best"]["it"],
+                                                     objective=res.selection["model_best"]["info"]["objective"])
     results["figures"] = figs
     write_json(out / "results.json", results)
     return res, results
 
 
+SELECTION_COLUMNS = ("start", "it", "objective", "one_minus_q0", "p0_survival", "p0_lo", "p0_hi", "p0_survival_rb",
+                     "p0_se_rb", "p0_attackers_destroyed", "p0_defenders_lost", "p0_runs")
+
+
+def write_selection(res, out: Path) -> dict[str, str]:
+    """The P0 validation of the iterates: ``p0_selection.csv`` / ``.json``, ``p0_selection.png`` (the
+    model's objective and the P0 survival against the iteration), ``trajectory_model_best.npz``."""
+    import csv
+    import io
+
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    from swarm_env.files import atomic_write_bytes
+    from train.runs import atomic_write_text, write_json
+
+    sel, obj = res.selection, res.objective
+    rows = sorted(sel["rows"], key=lambda r: (r["start"], r["it"]))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=SELECTION_COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: r[k] for k in SELECTION_COLUMNS})
+    atomic_write_text(out / "p0_selection.csv", buf.getvalue())
+    write_json(out / "p0_selection.json", dict(rows=rows, chosen=sel["chosen"], every=sel["every"], runs=sel["runs"],
+                                               seed=sel["seed"], model_best={k: v for k, v in sel["model_best"].items()
+                                                                             if k != "x"}))
+    mb = sel["model_best"]
+    obj.trajectory(mb["x"], objective_value=mb["info"]["objective"], one_minus_q0=mb["info"]["one_minus_q0"],
+                   start=mb["start"], iteration=mb["it"], selected_by="model").save(out / "trajectory_model_best.npz")
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.8, 5.6), sharex=True)
+    for s in sorted({r["start"] for r in rows}):
+        rs = [r for r in rows if r["start"] == s]
+        it = [r["it"] for r in rs]
+        a1.plot(it, [r["objective"] for r in rs], marker="o", ms=3, label=f"start: {s}")
+        y = [r["p0_survival_rb"] for r in rs]
+        e = [1.96 * r["p0_se_rb"] for r in rs]
+        a2.errorbar(it, y, yerr=e, marker="o", ms=3, capsize=2, label=f"start: {s}")
+    ch = sel["chosen"]
+    a2.plot([ch["it"]], [ch["p0_survival_rb"]], marker="*", ms=14, color="crimson", ls="none",
+            label=f"selected: {ch['start']} iteration {ch['it']}")
+    a2.axvline(mb["it"], color="grey", ls=":", label=f"model's best: iteration {mb['it']}")
+    a1.set_ylabel(f"objective J ({obj.mode})")
+    a2.set_ylabel("P0 HVU survival (95 %)")
+    a2.set_xlabel("Adam iteration")
+    a2.xaxis.set_major_locator(MaxNLocator(integer=True))
+    a1.set_title(f"{obj.scenario.name}: the {obj.mode} objective and P0 survival of the iterates\n"
+                 f"({sel['runs']} validation draws per layout, the same for every iterate)", fontsize=10)
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    buf2 = io.BytesIO()
+    fig.savefig(buf2, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(out / "p0_selection.png", buf2.getvalue())
+    return {"p0_selection": "p0_selection.png"}
+
+
 def run(args: argparse.Namespace) -> int:
-    _res, results = run_optimisation(args)
+    from agents.optimizer import TimeLimitReached
+
+    try:
+        _res, results = run_optimisation(args)
+    except TimeLimitReached as exc:
+        print(f"swarm optimize: stopped: {exc}", file=sys.stderr)
+        return 3
     print(f"{results['scenario']} {results['mode']}: 1 - Q0(tf) = {results['one_minus_q0']:.4g} "
           f"(log10 hazard {results['log10_hazard']:.4g}), max |u| control point {results['max_abs_accel_control_point']:.3g} "
           f"<= {results['u_max']:g}, {results['wall_s']:.0f} s -> {Path(args.out) / 'trajectory.npz'}")

@@ -15,6 +15,7 @@ Every number in the report is computed by this command; the verdicts are stated 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters", type=int, default=50, help="Adam iterations from the heuristic start")
     p.add_argument("--stationary-iters", type=int, default=10, help="Adam iterations from the stationary start")
     p.add_argument("--mode-a", default="P2", choices=["P1", "P2", "P3"], help="model optimised for finding (a)")
-    p.add_argument("--time-limit", type=float, default=540.0, help="seconds per optimisation")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="safety stop in seconds per optimisation: reaching it fails the command (the findings come "
+                        "from the iteration budgets, never from the machine's speed); default none")
+    p.add_argument("--plans", default=None,
+                   help="instead of the findings: fly NAME=PATH plans (comma-separated trajectory files of one "
+                        "scenario and layout) in P0 on common draws and write OUT/p0_plans.md and .json with "
+                        "paired differences (the first plan is the reference)")
+    p.add_argument("--scenario", default="small_20v5", help="--plans: the plans' scenario (default small_20v5)")
+    p.add_argument("--heldout-layouts", type=int, default=0,
+                   help="--plans: also fly them on this many held-out attacker layouts x --draws runs")
+    p.add_argument("--draws", type=int, default=50, help="--plans: P0 runs per held-out layout (default 50)")
     p.add_argument("--dtype", default="float64", choices=["float32", "float64"],
                    help="precision of the evaluations (default float64; the optimisations run in float32)")
     p.add_argument("--blends", default="0,0.3,0.5,0.55,0.6,0.65,0.7,0.75,0.8,0.9,1",
@@ -53,8 +64,9 @@ def _opt_args(args, scenario: str, mode: str, out: Path, overrides: list[str]) -
         scenario=scenario, mode=mode, order=args.order, out=str(out), layout_seed=args.layout_seed,
         iters=args.iters, stationary_iters=args.stationary_iters, starts="heuristic,stationary", lr=0.3,
         lr_final=0.03, objective="log_hazard", w_attackers=None, w_defenders=0.0, layouts=1, dtype="float32",
-        time_limit=args.time_limit,
-        checkpoint_every=5, resume=True, set=overrides, threads=None, no_progress=args.no_progress)
+        time_limit=args.time_limit, p0_select_every=0, p0_select_runs=200, p0_runs=32, p0_resample_every=0, init=None,
+        checkpoint_every=5, resume=(out / "checkpoint.pt").exists(), set=overrides, threads=None,
+        no_progress=args.no_progress)
 
 
 def _fmt_iv(iv: dict[str, float], digits: int = 3) -> str:
@@ -154,7 +166,8 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
     quick = " (quick smoke run: not the paper's scenarios)" if args.quick else ""
     L += [f"# Reproducing the paper's findings{quick}", "",
           "Written by `swarm reproduce" + (" --quick" if args.quick else "") + f" --out {args.out}` "
-          f"(total {wall:.0f} s on this machine). P0 results are fractions of {args.runs} Monte Carlo realisations "
+          f"(optimisations stopped by their iteration budgets: {args.iters} from the heuristic start, "
+          f"{args.stationary_iters} from the stationary one; no number here depends on the machine's speed). P0 results are fractions of {args.runs} Monte Carlo realisations "
           f"from one initial layout (layout seed {args.layout_seed}, draw seed {args.seed}) with Wilson 95 % "
           "intervals; the other quantities are means with normal 95 % intervals. Every controller sees the same "
           "layout and the same random draws (paired comparison).", ""]
@@ -163,7 +176,7 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
           f"Optimised in {a['opt_mode']} (order {oa['order']}, objective {oa.get('objective_name', 'log_hazard')}): "
           f"HVU hazard -log Q0(tf) = {oa['hazard']:.4g}, "
           f"1 - Q0(tf) = {oa['one_minus_q0']:.3g}, max |acceleration control point| = "
-          f"{oa['max_abs_accel_control_point']:.3f} <= u_max = {oa['u_max']:g}, {oa['wall_s']:.0f} s, "
+          f"{oa['max_abs_accel_control_point']:.3f} <= u_max = {oa['u_max']:g}, "
           f"{oa['n_rollouts']} rollouts.", "",
           "Starts: " + "; ".join(f"{s['start']} ({s['guess']}): initial 1 - Q0 = {s['initial']['one_minus_q0']:.3g}, "
                                  f"hazard {s['initial']['hazard']:.3g} -> best hazard {s['best']['hazard']:.3g} "
@@ -190,7 +203,7 @@ def _report(a: dict[str, Any], b: dict[str, Any], args, wall: float) -> str:
     L += [f"## (b) {b['scenario']}: P2-optimised trajectories in P0, P1, P2 and P3", "",
           f"P2 optimisation (order {ob['order']}, objective {ob.get('objective_name', 'log_hazard')}: J = log H0 - "
           f"w_att log D): log10 of the HVU's hazard {ob.get('log10_hazard', float('nan')):.5g}, 1 - Q0(tf) = "
-          f"{ob['one_minus_q0']:.3g}, {ob['wall_s']:.0f} s. Objective J by iteration from the heuristic start "
+          f"{ob['one_minus_q0']:.3g}. Objective J by iteration from the heuristic start "
           f"(iteration 0 first): {trace}.", "",
           "| model | HVU survival at t_f | attackers destroyed | defenders lost |", "|---|---|---|---|"]
     for m, r in b["models"].items():
@@ -264,14 +277,86 @@ def _strength_findings(rows: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def plans_study(args, out: Path) -> dict[str, Any]:
+    """``--plans``: the plans flown in P0 on common draws (layout ``--layout-seed``, ``--runs`` draws
+    of seed ``--seed``; then ``--heldout-layouts`` held-out layouts x ``--draws``), paired.
+
+    Each plan's outcomes are cached in ``OUT/p0_plans_cache`` under the sha256 of its file and the
+    draws, so plans can be added one at a time; the report is rebuilt from all of them."""
+    import hashlib
+
+    from agents.bernstein import BernsteinTrajectory
+    from swarm_env import load_scenario
+    from swarm_env.sim.rng import heldout_layout_seeds
+    from train.findings import fly_p0, paired_markdown, paired_summary
+    from train.runs import atomic_write_bytes, atomic_write_text, write_json
+
+    plans = {}
+    for item in (v.strip() for v in args.plans.split(",") if v.strip()):
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--plans: expected NAME=PATH items, got {item!r}")
+        plans[name] = Path(path)
+    sc = load_scenario(args.scenario)
+    cache = out / "p0_plans_cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    sets = [("layout", None, args.runs)]
+    if args.heldout_layouts > 0:
+        sets.append(("heldout", heldout_layout_seeds(args.heldout_layouts), args.draws))
+    result: dict[str, Any] = dict(scenario=sc.name, layout_seed=args.layout_seed, seed=args.seed,
+                                  plans={k: str(v) for k, v in plans.items()}, sets={})
+    md = [f"Plans flown in P0 by `swarm reproduce --plans ... --scenario {sc.name} --layout-seed {args.layout_seed} "
+          f"--runs {args.runs} --seed {args.seed}" + (f" --heldout-layouts {args.heldout_layouts} --draws {args.draws}"
+                                                      if args.heldout_layouts else "") + "` (every plan on the same "
+          "draws: paired differences).", ""]
+    for label, layouts, runs in sets:
+        outcomes = {}
+        for name, path in plans.items():
+            blob = path.read_bytes()
+            key = hashlib.sha256(blob + f"|{sc.name}|{args.layout_seed}|{layouts}|{runs}|{args.seed}".encode()).hexdigest()[:20]
+            f = cache / f"{key}.npy"
+            if f.exists():
+                outcomes[name] = np.load(f, allow_pickle=False)
+            else:
+                traj = BernsteinTrajectory.load(path)
+                outcomes[name] = fly_p0(traj, sc, runs, args.seed, args.layout_seed, layouts)
+                import io
+
+                buf = io.BytesIO()
+                np.save(buf, outcomes[name], allow_pickle=False)
+                atomic_write_bytes(f, buf.getvalue())
+        summ = paired_summary(outcomes, clusters=len(layouts) if layouts else 1)
+        result["sets"][label] = summ
+        title = (f"Layout {args.layout_seed}, {runs} P0 runs (seed {args.seed})" if layouts is None else
+                 f"{len(layouts)} held-out attacker layouts x {runs} runs (seed {args.seed}; intervals from the "
+                 "per-layout mean differences)")
+        md += [f"### {title}", "", paired_markdown(summ, list(plans)[:1] + list(plans)[1:]), ""]
+    write_json(out / "p0_plans.json", result)
+    atomic_write_text(out / "p0_plans.md", "\n".join(md))
+    return result
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from train.runs import atomic_write_text, make_run_dir, write_json
+    from agents.optimizer import TimeLimitReached
 
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)
+    if args.plans:
+        plans_study(args, out)
+        print(f"-> {out / 'p0_plans.md'}")
+        return 0
+    try:
+        return _findings(args, out)
+    except TimeLimitReached as exc:
+        print(f"swarm reproduce: stopped: {exc}", file=sys.stderr)
+        return 3
+
+
+def _findings(args: argparse.Namespace, out: Path) -> int:
+    from train.runs import atomic_write_text, make_run_dir, write_json
     if args.quick:
         sa = sb = "small_20v5"
         ov = ["t_final=8"]
