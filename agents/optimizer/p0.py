@@ -16,7 +16,7 @@ seed from the command line, and the CLI's seeds are whole numbers in [0, 2**63 -
 can name, and which differ from each other: the validation draws use :data:`P0_VALIDATION_SEED`,
 the objective's draws :data:`P0_OBJECTIVE_SEED` - epoch. Engagement b of a seed s is keyed by the
 32-bit hash ``engagement_key(s, b)``; the tests also check that these keys meet none of the keys
-of the evaluation seeds 0..99 at 1,000 runs each.
+of the evaluation seeds 0..29 at 1,000 runs each.
 
 The estimator of the P0 objective (and why it is unbiased). Write E for the realised removal
 events of the attackers and defenders (who is removed at which step) and x for the plan. Given

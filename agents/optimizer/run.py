@@ -68,7 +68,9 @@ class OptimizeConfig:
     ``p0_select_every`` k > 0: every k-th iterate (and each start's last and model-best iterate)
     is flown in P0 on ``p0_select_runs`` validation draws per layout (the seed
     :data:`~agents.optimizer.p0.P0_VALIDATION_SEED`, the same draws for every iterate) and the
-    run returns the iterate of the highest P0 survival; 0: the model's best iterate is returned.
+    run returns the iterate of the highest P0 survival; 0 (the default here, so that library
+    callers such as the comparisons and sweeps keep their plans; ``swarm optimize`` defaults to 5):
+    the model's best iterate is returned.
     """
 
     scenario: str = "paper_100v25"
@@ -88,7 +90,7 @@ class OptimizeConfig:
     checkpoint_every: int = 5
     time_limit: float | None = None  # a safety stop (seconds): the run checkpoints and fails loudly
     overrides: dict[str, Any] = field(default_factory=dict)  # scenario field overrides
-    p0_select_every: int = 5  # 0: off; k: validate every k-th iterate in P0, return the best
+    p0_select_every: int = 0  # k > 0: validate every k-th iterate in P0, return the best (swarm optimize: 5)
     p0_select_runs: int = 200  # validation draws per layout
     p0_runs: int = 32  # mode P0: realisations per layout of the objective's sample
     p0_resample_every: int = 0  # mode P0: new draws every this many iterations (0: one fixed sample)

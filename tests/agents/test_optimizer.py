@@ -185,7 +185,9 @@ def test_resume_never_unpickles_a_hostile_checkpoint(tmp_path) -> None:
 
 @pytest.mark.parametrize("bad", [dict(iters=-1), dict(lr=-1.0), dict(lr=float("nan")), dict(time_limit=-1.0),
                                  dict(starts=()), dict(starts=("nope",)), dict(w_attackers=float("nan")),
-                                 dict(objective="loss"), dict(layouts=0), dict(dtype="float16")])
+                                 dict(objective="loss"), dict(layouts=0), dict(dtype="float16"),
+                                 dict(p0_select_every=-1), dict(p0_select_runs=1), dict(p0_runs=1),
+                                 dict(p0_resample_every=-2), dict(init="plan.npz"), dict(mode="P4")])
 def test_config_rejects_bad_values(bad) -> None:
     key = next(iter(bad))
     with pytest.raises(ValueError, match=key if key != "starts" else "start"):

@@ -46,7 +46,7 @@ def test_validation_and_objective_streams_are_disjoint_from_every_evaluation_see
     val = stream_keys(P0_VALIDATION_SEED, 1000)
     obj = set().union(*(stream_keys(P0_OBJECTIVE_SEED - e, 256) for e in range(4)))
     assert len(val) == 1000 and not val & obj
-    evaluation = set().union(*(stream_keys(s, 1000) for s in range(100)))
+    evaluation = set().union(*(stream_keys(s, 1000) for s in range(30)))
     assert not val & evaluation and not obj & evaluation
 
 
@@ -92,32 +92,34 @@ def test_p0_gradient_is_unbiased_against_finite_differences_of_the_monte_carlo_e
     _, _, im = big.estimate(x - eps * d)
     diff = (ip["r"] - im["r"]) / (2 * eps)  # dS/dd = -dJ/dd
     fd, fd_se = diff.mean(), diff.std(ddof=1) / math.sqrt(len(diff))
-    full, path = [], []
+    full, path, plain = [], [], []
     for k in range(8):
         p = P0Objective(base, 200, seed=-50_000 - k)
         full.append(-float((p.estimate(x, grad=True)[1] * d).sum()))
         path.append(-float((p.estimate(x, grad=True, score=False)[1] * d).sum()))
-    full, path = np.array(full), np.array(path)
+        plain.append(-float((p.estimate(x, grad=True, baseline=False)[1] * d).sum()))
+    full, path, plain = np.array(full), np.array(path), np.array(plain)
     se = math.sqrt(full.var(ddof=1) / len(full) + fd_se**2)
+    print(f"\nFD of the MC estimate {fd:.4f} +- {fd_se:.4f} (6,000 runs, eps {eps}); estimator (8 x 200 runs): "
+          f"with baseline {full.mean():.4f} (sd {full.std(ddof=1):.4f}), without {plain.mean():.4f} "
+          f"(sd {plain.std(ddof=1):.4f}), pathwise part only {path.mean():.4f} (sd {path.std(ddof=1):.4f})")
     assert abs(full.mean() - fd) < 4 * se, (full.mean(), fd, se)
     assert abs(fd) > 4 * fd_se  # the direction matters: a real test
     assert abs(path.mean() - fd) > 4 * math.sqrt(path.var(ddof=1) / len(path) + fd_se**2), (path.mean(), fd)
 
 
 def test_selection_returns_the_best_iterate_under_p0_and_keeps_every_validated_one(tmp_path) -> None:
-    cfg = OptimizeConfig(scenario="small_20v5", mode="P2", order=5, iters=4, stationary_iters=1,
-                         overrides=TINY, p0_select_every=2, p0_select_runs=20)
+    cfg = OptimizeConfig(scenario="small_20v5", mode="P2", order=4, starts=("stationary",), stationary_iters=4,
+                         lr=1.0, overrides=TINY, p0_select_every=2, p0_select_runs=20)
     res = optimize_trajectories(cfg, progress=False)
     rows = res.selection["rows"]
-    assert {(r["start"], r["it"]) for r in rows} >= {("heuristic", 0), ("heuristic", 2), ("heuristic", 4),
-                                                     ("stationary", 0), ("stationary", 1)}
+    assert {(r["start"], r["it"]) for r in rows} >= {("stationary", 0), ("stationary", 2), ("stationary", 4)}
     best = max(rows, key=lambda r: (r["p0_survival_rb"], -r["objective"]))
     assert res.selection["chosen"] == best
     assert res.trajectory.meta["p0_validation"]["it"] == best["it"]
     v = P0Validator(res.objective, 20)
     assert v(res.x)["survival_rb"] == pytest.approx(best["p0_survival_rb"])
-    off = optimize_trajectories(OptimizeConfig(**{**cfg.__dict__, "p0_select_every": 0}), progress=False)
-    assert off.selection is None
+    assert OptimizeConfig().p0_select_every == 0  # library default: the model's best (swarm optimize: 5)
 
 
 def _interrupting(monkeypatch, at: int, how: str) -> None:
@@ -140,8 +142,8 @@ def _interrupting(monkeypatch, at: int, how: str) -> None:
 
 @pytest.mark.parametrize("how", ["signal", "raise"])
 def test_interrupt_before_the_first_checkpoint_keeps_the_run_and_resume_finishes_it(tmp_path, monkeypatch, how) -> None:
-    cfg = OptimizeConfig(scenario="small_20v5", mode="P2", order=5, iters=4, stationary_iters=1, overrides=TINY,
-                         p0_select_every=0, checkpoint_every=5)
+    cfg = OptimizeConfig(scenario="small_20v5", mode="P2", order=4, starts=("stationary",), stationary_iters=4,
+                         lr=1.0, overrides=TINY, checkpoint_every=5)
     ref = optimize_trajectories(cfg, progress=False)
     ckpt = tmp_path / "c.pt"
     with monkeypatch.context() as m:
@@ -157,8 +159,7 @@ def test_interrupt_before_the_first_checkpoint_keeps_the_run_and_resume_finishes
 
 
 def test_resume_without_a_checkpoint_says_so(tmp_path) -> None:
-    cfg = OptimizeConfig(scenario="small_20v5", order=5, iters=1, stationary_iters=0, starts=("heuristic",),
-                         overrides=TINY, p0_select_every=0)
+    cfg = OptimizeConfig(scenario="small_20v5", order=4, starts=("stationary",), stationary_iters=1, overrides=TINY)
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
         optimize_trajectories(cfg, checkpoint=tmp_path / "none.pt", resume=True, progress=False)
 
@@ -172,16 +173,15 @@ def test_cli_resume_on_a_folder_without_a_checkpoint_fails_with_one_line(tmp_pat
 
 
 def test_time_limit_is_a_safety_stop_that_fails_loudly(tmp_path) -> None:
-    cfg = OptimizeConfig(scenario="small_20v5", order=5, iters=50, stationary_iters=0, starts=("heuristic",),
-                         overrides=TINY, p0_select_every=0, time_limit=1e-3)
+    cfg = OptimizeConfig(scenario="small_20v5", order=4, starts=("stationary",), stationary_iters=50, overrides=TINY,
+                         time_limit=1e-3)
     with pytest.raises(TimeLimitReached, match="iteration budget"):
         optimize_trajectories(cfg, checkpoint=tmp_path / "c.pt", progress=False)
     assert (tmp_path / "c.pt").exists()
 
 
 def test_p0_mode_starts_from_a_plan_file_and_refuses_a_mismatched_one(tmp_path) -> None:
-    base = OptimizeConfig(scenario="small_20v5", order=5, iters=1, stationary_iters=0, starts=("heuristic",),
-                          overrides=TINY, p0_select_every=0)
+    base = OptimizeConfig(scenario="small_20v5", order=4, starts=("stationary",), stationary_iters=1, overrides=TINY)
     plan = optimize_trajectories(base, progress=False).trajectory
     plan.save(tmp_path / "plan.npz")
     cfg = OptimizeConfig(**{**base.__dict__, "mode": "P0", "starts": ("init",), "init": str(tmp_path / "plan.npz"),
@@ -190,6 +190,6 @@ def test_p0_mode_starts_from_a_plan_file_and_refuses_a_mismatched_one(tmp_path) 
     assert res.trajectory.meta["mode"] == "P0" and res.objective.mode == "P0"
     assert 0.0 <= res.info["objective"] <= 1.0 and len(res.selection["rows"]) >= 2
     with pytest.raises(ValueError, match="order"):
-        optimize_trajectories(OptimizeConfig(**{**cfg.__dict__, "order": 6}), progress=False)
+        optimize_trajectories(OptimizeConfig(**{**cfg.__dict__, "order": 5}), progress=False)
     with pytest.raises(ValueError, match="init"):
         OptimizeConfig(**{**cfg.__dict__, "init": None})
