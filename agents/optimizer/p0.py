@@ -200,7 +200,7 @@ class P0Objective:
         self.runs = self._batch.runs
         self.n_evals, self._grad_evals = 0, 0
         for name in ("projection", "fixed", "shared", "scenario", "order", "layout_seed", "attacker_layouts",
-                     "attacker_pos", "defender_pos", "start_step", "dtype"):
+                     "attacker_pos", "defender_pos", "start_step", "dtype", "w_attackers", "w_defenders"):
             setattr(self, name, getattr(base, name))
         self.objective = "p0_survival"
 

@@ -189,6 +189,12 @@ def test_p0_mode_starts_from_a_plan_file_and_refuses_a_mismatched_one(tmp_path) 
     res = optimize_trajectories(cfg, progress=False)
     assert res.trajectory.meta["mode"] == "P0" and res.objective.mode == "P0"
     assert 0.0 <= res.info["objective"] <= 1.0 and len(res.selection["rows"]) >= 2
+    from train.commands.optimize import results_dict, write_selection  # what swarm optimize --mode P0 writes
+
+    assert results_dict(res)["mode"] == "P0"
+    write_selection(res, tmp_path)
+    for f in ("p0_selection.csv", "p0_selection.json", "p0_selection.png", "trajectory_model_best.npz"):
+        assert (tmp_path / f).exists(), f
     with pytest.raises(ValueError, match="order"):
         optimize_trajectories(OptimizeConfig(**{**cfg.__dict__, "order": 5}), progress=False)
     with pytest.raises(ValueError, match="init"):

@@ -210,13 +210,17 @@ def write_selection(res, out: Path) -> dict[str, str]:
     obj.trajectory(mb["x"], objective_value=mb["info"]["objective"], one_minus_q0=mb["info"]["one_minus_q0"],
                    start=mb["start"], iteration=mb["it"], selected_by="model").save(out / "trajectory_model_best.npz")
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.8, 5.6), sharex=True)
-    for s in sorted({r["start"] for r in rows}):
+    for k, s in enumerate(sorted({r["start"] for r in rows})):
         rs = [r for r in rows if r["start"] == s]
         it = [r["it"] for r in rs]
-        a1.plot(it, [r["objective"] for r in rs], marker="o", ms=3, label=f"start: {s}")
+        hs = [h for h in (getattr(res, "history", None) or []) if h["start"] == s]
+        if hs:  # every iteration's objective, the validated ones marked
+            a1.plot([h["it"] for h in hs], [h["objective"] for h in hs], lw=1, alpha=0.6, color=f"C{k}")
+        a1.plot(it, [r["objective"] for r in rs], marker="o", ms=3, ls="none" if hs else "-", color=f"C{k}",
+                label=f"start: {s}")
         y = [r["p0_survival_rb"] for r in rs]
         e = [1.96 * r["p0_se_rb"] for r in rs]
-        a2.errorbar(it, y, yerr=e, marker="o", ms=3, capsize=2, label=f"start: {s}")
+        a2.errorbar(it, y, yerr=e, marker="o", ms=3, capsize=2, color=f"C{k}", label=f"start: {s}")
     ch = sel["chosen"]
     a2.plot([ch["it"]], [ch["p0_survival_rb"]], marker="*", ms=14, color="crimson", ls="none",
             label=f"selected: {ch['start']} iteration {ch['it']}")

@@ -309,6 +309,13 @@ def plans_study(args, out: Path) -> dict[str, Any]:
           f"--runs {args.runs} --seed {args.seed}" + (f" --heldout-layouts {args.heldout_layouts} --draws {args.draws}"
                                                       if args.heldout_layouts else "") + "` (every plan on the same "
           "draws: paired differences).", ""]
+    md += ["| plan | file | made in | order | iteration | chosen by |", "|---|---|---|---|---|---|"]
+    for name, path in plans.items():
+        meta = BernsteinTrajectory.load(path).meta
+        chosen = meta.get("selected_by") or ("P0 validation" if "p0_validation" in meta else "the model's objective")
+        md.append(f"| {name} | `{path}` | {meta.get('mode', '?')} | {meta.get('order', '?')} | "
+                  f"{meta.get('iteration', '?')} | {chosen} |")
+    md.append("")
     for label, layouts, runs in sets:
         outcomes = {}
         for name, path in plans.items():
