@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from agents.bernstein import BernsteinTrajectory
@@ -31,3 +32,20 @@ def test_blends_span_stationary_to_the_plan_and_stay_feasible(tmp_path) -> None:
     assert md.count("\n| ") == 4  # header + 3 rows
     plot_plan_strength(rows, tmp_path / "s.png", "t")
     assert (tmp_path / "s.png").stat().st_size > 10_000
+
+
+def test_paired_summary_pairs_the_draws_and_clusters_by_layout() -> None:
+    from train.findings import paired_markdown, paired_summary
+
+    rng = np.random.default_rng(0)
+    a = rng.random(400) < 0.8
+    b = a.copy()
+    b[:40] = False  # b loses exactly the first 40 draws a won or lost: a paired difference
+    s = paired_summary({"a": a, "b": b})
+    d = s["differences"]["a - b"]
+    assert d["mean"] == pytest.approx(float(a[:40].sum()) / 400)
+    assert d["lo"] > 0  # paired: a difference this consistent is significant
+    assert s["plans"]["a"]["lo"] < s["plans"]["a"]["survival"] < s["plans"]["a"]["hi"]
+    c = paired_summary({"a": a, "b": b}, clusters=20)  # 20 layouts x 20 draws
+    assert c["differences"]["a - b"]["mean"] == pytest.approx(d["mean"]) and c["differences"]["a - b"]["se"] != d["se"]
+    assert "| a - b |" in paired_markdown(s, ["a"])
