@@ -122,11 +122,16 @@ class RecedingHorizonController:
     def _initial_guess(self, state: SimState) -> None:
         """Each engagement's best heuristic rest-to-rest plan (one batched rollout per guess)."""
         t0 = time.perf_counter()
-        obj = self._objective(state)
+        # one problem per distinct initial state (all P0 realisations of a layout start alike)
+        reps, inverse, live = _distinct_states(state)
+        if not len(reps):  # nothing to decide anywhere: plan every engagement (its guess is never used)
+            reps, inverse = np.arange(state.step.shape[0]), np.arange(state.step.shape[0])
+        obj = self._objective(state.index(torch.as_tensor(reps)))
         x0, _ = best_guess(obj)
-        self.tracker.set_plans(obj.control_points(x0), 0.0)
-        self.stats.append(dict(t=0.0, kind="initial_guess", wall_s=time.perf_counter() - t0, batch=obj.batch_size,
-                               rollouts=obj.n_evals))
+        planned = obj.control_points(x0)  # (G, M, n + 1, 3)
+        self.tracker.set_plans(planned[inverse], 0.0)
+        self.stats.append(dict(t=0.0, kind="initial_guess", wall_s=time.perf_counter() - t0,
+                               batch=state.step.shape[0], planned=len(reps), rollouts=obj.n_evals))
 
     def replan(self, state: SimState) -> None:
         """Re-optimise every engagement's rest of plan from ``state`` (one batched optimisation).
@@ -185,9 +190,10 @@ def _distinct_states(state: SimState) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
     Returns ``(reps, inverse, live)``: indices of the representatives, each engagement's group
     (index into ``reps``; meaningless where not ``live``) and the mask of engagements with a
-    living HVU and at least one living attacker. States are grouped by their alive flags and
-    then checked to be equal in every position and velocity (a group that is not is split into
-    single engagements).
+    living HVU and at least one living attacker. Two engagements are in one group when their
+    alive flags and every position and velocity are equal (exactly: the same layout with the same
+    agents destroyed so far, e.g. every P0 realisation before its first loss, or every draw of one
+    held-out layout at t = 0).
     """
     alive_a = state.attacker_alive & (state.attacker_q > 0)
     live = ((state.hvu_q > 0) & alive_a.any(-1)).cpu().numpy()
@@ -196,17 +202,16 @@ def _distinct_states(state: SimState) -> tuple[np.ndarray, np.ndarray, np.ndarra
     idx = np.flatnonzero(live)
     if not idx.size:
         return idx, inverse, live
-    key = torch.cat([alive_a, state.defender_alive & (state.defender_q > 0)], 1)[torch.as_tensor(idx)]
+    sel = torch.as_tensor(idx, device=state.attacker_pos.device)
+    flags = torch.cat([alive_a, state.defender_alive & (state.defender_q > 0)], 1)[sel]
+    key = torch.cat([flags.to(torch.float64), *(getattr(state, f).detach()[sel].reshape(idx.size, -1).double()
+                                               for f in ("attacker_pos", "attacker_vel", "defender_pos", "defender_vel"))], 1)
     _, inv = torch.unique(key, dim=0, return_inverse=True)
     inv = inv.cpu().numpy()
-    reps_local = np.array([np.flatnonzero(inv == g)[0] for g in range(inv.max() + 1)])
-    reps = idx[reps_local]
-    members = state.index(torch.as_tensor(idx))
-    rep_of = torch.as_tensor(reps_local[inv])
-    same = all(bool(torch.equal(getattr(members, f), getattr(members, f)[rep_of]))
-               for f in ("attacker_pos", "attacker_vel", "defender_pos", "defender_vel"))
-    if not same:  # identical flags, different histories: plan every engagement on its own
-        inverse[idx] = np.arange(idx.size)
-        return idx, inverse, live
-    inverse[idx] = inv
-    return reps, inverse, live
+    first = np.full(inv.max() + 1, idx.size)
+    np.minimum.at(first, inv, np.arange(idx.size))  # each group's first member
+    order = np.argsort(first, kind="stable")  # groups numbered by their first member, in batch order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    inverse[idx] = rank[inv]
+    return idx[first[order]], inverse, live

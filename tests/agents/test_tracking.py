@@ -129,11 +129,36 @@ def test_distinct_states_plan_once_per_group_and_skip_finished_engagements() -> 
     reps, inverse, live = _distinct_states(replace(st, attacker_alive=alive, attacker_q=q, hvu_q=hvu_q))
     assert live.tolist() == [True, True, True, True, False]
     assert len(reps) == 2 and inverse[0] == inverse[1] == inverse[3] != inverse[2]
-    # equal flags but different positions: every engagement is planned on its own
+    # equal flags but different positions: the moved engagement is a group of its own, the rest one group
     moved = st.attacker_pos.clone()
     moved[1] += 0.5
     reps, inverse, _ = _distinct_states(replace(st, attacker_pos=moved))
-    assert len(reps) == 5 and sorted(inverse.tolist()) == [0, 1, 2, 3, 4]
+    assert reps.tolist() == [0, 1] and inverse.tolist() == [0, 1, 0, 0, 0]
+    # groups are numbered by their first member in batch order, whatever the sort order of their states
+    moved[0] += 1.0
+    reps, inverse, _ = _distinct_states(replace(st, attacker_pos=moved))
+    assert reps.tolist() == [0, 1, 2] and inverse.tolist() == [0, 1, 2, 2, 2]
+
+
+def test_mpc_initial_guess_is_planned_once_per_distinct_layout() -> None:
+    sc = load_scenario("small_20v5", mode="P0", **SHORT)
+    sim = Simulator(sc, 4, seed=0, dtype=torch.float64)
+    att = torch.stack([initial_layout(sc, s, dtype=torch.float64)[0] for s in (0, 0, 1, 0)])
+    dfd = initial_layout(sc, 0, dtype=torch.float64)[1].expand(4, -1, -1)
+    sim.reset(attacker_pos=att, defender_pos=dfd)
+    ctrl = RecedingHorizonController(None, replan_every=100.0, iters=1, order=8)
+    ctrl.reset(sim)
+    assert ctrl.stats[0]["kind"] == "initial_guess" and ctrl.stats[0]["planned"] == 2
+    cp = ctrl.tracker.control_points
+    assert torch.equal(cp[0], cp[1]) and torch.equal(cp[0], cp[3]) and not torch.equal(cp[0], cp[2])
+    # the same plans as each layout planned alone
+    for k, s in ((0, 0), (2, 1)):
+        one = Simulator(sc, 1, seed=0, dtype=torch.float64)
+        a1, d1 = initial_layout(sc, s, dtype=torch.float64)
+        one.reset(attacker_pos=a1[None], defender_pos=initial_layout(sc, 0, dtype=torch.float64)[1][None])
+        alone = RecedingHorizonController(None, replan_every=100.0, iters=1, order=8)
+        alone.reset(one)
+        assert torch.allclose(alone.tracker.control_points[0], cp[k], atol=1e-9)
 
 
 def test_mpc_plans_of_identical_engagements_equal_a_single_engagement() -> None:
