@@ -93,6 +93,7 @@ nav:
   - Optimiser and findings:
       - Bernstein optimiser: optimizer.md
       - The paper's findings: findings.md
+      - "Open-loop plans under P0": p0_plans.md
   - Training:
       - Training defenders: training.md
       - PPO in P2 (experiments): ppo_p2_drift.md
