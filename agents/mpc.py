@@ -123,7 +123,7 @@ class RecedingHorizonController:
         """Each engagement's best heuristic rest-to-rest plan (one batched rollout per guess)."""
         t0 = time.perf_counter()
         # one problem per distinct initial state (all P0 realisations of a layout start alike)
-        reps, inverse, live = _distinct_states(state)
+        reps, inverse, _ = _distinct_states(state)
         if not len(reps):  # nothing to decide anywhere: plan every engagement (its guess is never used)
             reps, inverse = np.arange(state.step.shape[0]), np.arange(state.step.shape[0])
         obj = self._objective(state.index(torch.as_tensor(reps)))

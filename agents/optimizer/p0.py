@@ -165,8 +165,13 @@ class P0Validator:
         conditional survival along each path: the same expectation, lower variance) with its
         standard error ``se_rb``, and the mean attackers destroyed and defenders lost."""
         b = self._batch
-        with torch.no_grad():
-            out = p0_paths(b.sim, b.start, b.grid(torch.as_tensor(np.asarray(x), dtype=b.base.dtype)))
+        with torch.no_grad():  # the simulator's rollout (its fused native step where available): in P0
+            # its hvu_log_q is the HVU's conditional log-survival along the path, p0_paths' log_r
+            b.sim.set_state(b.start)
+            h = b.sim.rollout(defender_pos=b.grid(torch.as_tensor(np.asarray(x), dtype=b.base.dtype)))
+        fin = h.final
+        out = dict(alive=fin.hvu_alive, log_r=h.hvu_log_q[-1],
+                   attackers_destroyed=(~fin.attacker_alive).sum(-1), defenders_lost=(~fin.defender_alive).sum(-1))
         self.n_evals += 1
         n = b.sim.batch_size
         alive = float(out["alive"].double().sum())

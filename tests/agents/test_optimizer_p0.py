@@ -63,6 +63,24 @@ def test_rao_blackwell_survival_agrees_with_the_indicator_and_has_less_spread() 
     assert v(x + 0.3 * np.sign(x))["survival_rb"] != r["survival_rb"]
 
 
+def test_validator_rollout_equals_the_stepwise_paths() -> None:
+    """The validator flies plans with the simulator's rollout (the fused native step where built);
+    p0_paths steps the torch physics one step at a time: same draws, same flags, same log r."""
+    from agents.optimizer.p0 import p0_paths
+
+    base, x = _fight()
+    v = P0Validator(base, 64)
+    r = v(x)
+    b = v._batch
+    with torch.no_grad():
+        out = p0_paths(b.sim, b.start, b.grid(torch.as_tensor(x, dtype=b.base.dtype)))
+    n = b.sim.batch_size
+    assert r["survival"] == float(out["alive"].double().sum()) / n
+    rb = float(out["log_r"].double().exp().mean())
+    assert abs(r["survival_rb"] - rb) <= 1e-12
+    assert r["attackers_destroyed"] == float(out["attackers_destroyed"].double().mean())
+
+
 def test_p0_objective_reports_its_sample_and_a_finite_gradient() -> None:
     base, x = _fight()
     p = P0Objective(base, 64)

@@ -154,7 +154,7 @@ def test_mpc_initial_guess_is_planned_once_per_distinct_layout() -> None:
     # the same plans as each layout planned alone
     for k, s in ((0, 0), (2, 1)):
         one = Simulator(sc, 1, seed=0, dtype=torch.float64)
-        a1, d1 = initial_layout(sc, s, dtype=torch.float64)
+        a1, _ = initial_layout(sc, s, dtype=torch.float64)
         one.reset(attacker_pos=a1[None], defender_pos=initial_layout(sc, 0, dtype=torch.float64)[1][None])
         alone = RecedingHorizonController(None, replan_every=100.0, iters=1, order=8)
         alone.reset(one)
