@@ -108,7 +108,9 @@ def advance(p: Params, mode: str, st: SimState, ev: Evaluation, u, s_next, w_nex
         att_alive = st.attacker_alive & (draws[:, 1 : 1 + n] < torch.exp(ev.log_att))
         def_alive = st.defender_alive & (draws[:, 1 + n :] < torch.exp(ev.log_def))
         att_q, def_q, hvu_q = att_alive.to(dtype), def_alive.to(dtype), hvu_alive.to(dtype)
-        hvu_log_q = torch.log(hvu_q)
+        # the HVU's conditional log-survival given the realised path of everything else: it is static
+        # and shoots nobody, so its factors do not depend on its own flag (Rao-Blackwell; stats.py)
+        hvu_log_q = st.hvu_log_q + ev.log_hvu
     else:
         log_att, log_def = ev.log_att, ev.log_def
         if mode == "P3":  # dropped agents are not fired at: their Q freezes

@@ -20,7 +20,10 @@ class SimState:
 
     In P0 the ``*_q`` are the alive flags as floats; in P3 ``*_alive`` is the threshold
     indicator; in P1 and P2 every ``*_alive`` stays true. ``hvu_log_q`` is log Q_0 accumulated
-    from its factors (it does not underflow where Q_0 does; in P0 it is 0 or -inf).
+    from its factors (it does not underflow where Q_0 does). In P0 it is the sum of the HVU's
+    per-step log survival factors along the realised path (whether or not the HVU is still
+    alive): the log of its conditional survival given everything else, whose exponential is the
+    Rao-Blackwellised estimate of the HVU's survival (:mod:`swarm_env.sim.stats`).
     """
 
     t: torch.Tensor  # (B,)
