@@ -25,6 +25,12 @@ paired (the same initial positions and the same random numbers). Each row carrie
 the controller spent: its one-time build, its per-layout build (a per-layout optimisation), and
 its online compute per engagement (re-planning).
 
+In P0 each row carries both HVU survival estimators of the same runs (the Bernoulli fraction and
+the Rao-Blackwellised one, :mod:`swarm_env.sim.stats`) and the paired difference of its
+Rao-Blackwellised per-run survivals to those of the best row, with a 95 % interval (over the
+layouts in the held-out setting, over the runs otherwise): the one test to quote, far tighter
+than "outside both intervals".
+
 Every spec is checked before anything is built or evaluated; cached artefacts are reused when
 the command is run again on the same folder (an interrupted comparison resumes; an interrupted
 training run resumes from its checkpoint).
@@ -260,6 +266,7 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print, progress: boo
     layouts = cfg.attacker_layouts
     dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
     rows: list[dict[str, Any]] = []
+    samples: list[Any] = []
     built: dict[str, str] = {}
     for entry in cfg.controllers:
         folder = out / "artifacts" / _slug(entry.label)
@@ -290,9 +297,12 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print, progress: boo
                "online_s_per_engagement": cost.get("replan_s_per_engagement", 0.0),
                **summary(res, curves=False)}
         rows.append(row)
+        samples.append(res.get("per_run", {}).get("hvu_rb"))
         h = row["hvu_survival"]
         log(f"  {entry.label:<24} HVU survival {h['mean']:.3f} [{h['lo']:.3f}, {h['hi']:.3f}]")
         write_json(out / "comparison.json", {"config": cfg.model_dump(), "rows": rows})
+    add_paired_differences(rows, samples, cfg.runs if layouts else None)
+    write_json(out / "comparison.json", {"config": cfg.model_dump(), "rows": rows})
     md = comparison_markdown(rows, cfg)
     atomic_write_text(out / "comparison.md", md)
     where = (f"{cfg.heldout_layouts} held-out layouts x {cfg.runs} runs" if layouts
@@ -302,6 +312,24 @@ def run_comparison(cfg: CompareConfig, out: str | Path, log=print, progress: boo
     return {"rows": rows, "markdown": md}
 
 
+def add_paired_differences(rows: list[dict[str, Any]], samples: list[Any], runs_per_layout: int | None) -> None:
+    """Give every P0 row ``paired_difference_to_best`` (its Rao-Blackwellised per-run survivals minus
+    the best row's, :func:`swarm_env.sim.stats.paired_difference`; clustered by layout when
+    ``runs_per_layout`` is given) and ``best`` (the label of the reference row)."""
+    import numpy as np
+
+    from swarm_env.sim.stats import paired_difference
+
+    have = [i for i, x in enumerate(samples) if x is not None]
+    if not have:
+        return
+    best = max(have, key=lambda i: float(np.mean(samples[i])))
+    for i in have:
+        clusters = None if runs_per_layout is None else np.arange(len(samples[i])) // runs_per_layout
+        rows[i]["paired_difference_to_best"] = paired_difference(samples[i], samples[best], clusters)
+        rows[i]["best"] = rows[best]["label"]
+
+
 def comparison_markdown(rows: list[dict[str, Any]], cfg: CompareConfig) -> str:
     def iv(d: dict[str, float], fmt: str) -> str:
         return f"{d['mean']:{fmt}} [{d['lo']:{fmt}}, {d['hi']:{fmt}}]"
@@ -309,9 +337,18 @@ def comparison_markdown(rows: list[dict[str, Any]], cfg: CompareConfig) -> str:
     def secs(v: float) -> str:  # below 10 ms: nothing to speak of
         return "-" if not v or v < 0.01 else (f"{v:.0f}" if v >= 10 else f"{v:.2g}")
 
-    head = ("| controller | HVU survival at t_f (95 % CI) | attackers destroyed | defenders lost | "
-            "build, once (s) | build per layout (s) | online per engagement (s) |\n|---|---|---|---|---|---|---|\n")
-    body = "".join(f"| {r['label']} | {iv(r['hvu_survival'], '.3f')} | {iv(r['attackers_destroyed'], '.2f')} | "
+    def rb(r: dict[str, Any]) -> str:
+        return iv(r["hvu_survival_rb"], ".3f") if "hvu_survival_rb" in r else "-"
+
+    def diff(r: dict[str, Any]) -> str:
+        d = r.get("paired_difference_to_best")
+        return "-" if d is None else ("best" if r["label"] == r["best"] else iv(d, "+.3f"))
+
+    head = ("| controller | HVU survival at t_f (95 % CI) | HVU survival, Rao-Blackwell | paired diff. to best | "
+            "attackers destroyed | defenders lost | "
+            "build, once (s) | build per layout (s) | online per engagement (s) |\n|---|---|---|---|---|---|---|---|---|\n")
+    body = "".join(f"| {r['label']} | {iv(r['hvu_survival'], '.3f')} | {rb(r)} | {diff(r)} | "
+                   f"{iv(r['attackers_destroyed'], '.2f')} | "
                    f"{iv(r['defenders_lost'], '.2f')} | {secs(r.get('build_s', 0.0))} | "
                    f"{secs(r.get('per_layout_build_s', 0.0))} | {secs(r.get('online_s_per_engagement', 0.0))} |\n"
                    for r in rows)

@@ -64,3 +64,14 @@ def test_layout_level_intervals_with_attacker_layouts():
     assert est["rao_blackwell_layouts"]["clusters"] == 3
     assert len(res["hvu_survival_rb_by_layout"]) == 3
     assert est["rao_blackwell_layouts"]["mean"] == pytest.approx(np.mean(res["hvu_survival_rb_by_layout"]))
+
+
+def test_compare_rows_gain_the_paired_difference_to_the_best_row():
+    from train.compare import add_paired_differences
+
+    rows = [{"label": "a"}, {"label": "b"}, {"label": "det"}]
+    a = np.linspace(0.2, 0.8, 40)
+    add_paired_differences(rows, [a, a - 0.05, None], runs_per_layout=10)
+    assert rows[0]["best"] == rows[1]["best"] == "a" and "paired_difference_to_best" not in rows[2]
+    d = rows[1]["paired_difference_to_best"]
+    assert d["mean"] == pytest.approx(-0.05) and d["clusters"] == 4 and d["hi"] < 0
