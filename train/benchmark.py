@@ -1,0 +1,452 @@
+"""The benchmark (``swarm benchmark``): every controller family on task distributions, held-out draws.
+
+A suite (``configs/suites/NAME.yaml``) lists tasks (:mod:`swarm_env.sim.tasks`: distributions over
+engagements), controllers, the held-out draws to evaluate on and the P0 runs per draw::
+
+    name: paper
+    runs: 20               # P0 realisations per draw
+    draws: 4               # held-out draws 0..3 of every task (or name them: --param-seeds/--layout-seeds)
+    seed: 0                # seed of the P0 draws (the same for every controller: paired)
+    tasks: [ {name: ..., scenario: ..., attackers: [90, 110], ...}, ... ]
+    controllers:
+      - {label: stationary, spec: stationary}
+      - {label: greedy, spec: greedy}
+      - {label: "open-loop Bernstein (P2)", open_loop: {mode: P2, iters: 10, order: 7}}
+      - {label: MPC, spec: "mpc?replan_every=10", tasks: [small]}     # only on some tasks
+      - {label: my policy, spec: runs/ppo_task_small, family: learned}  # a run folder (hook)
+
+Every (task, controller, draw) result is written to ``OUT/results/TASK/CONTROLLER/DRAW.json`` as it
+completes (the draw, the summary, the per-run samples and the compute); running the command
+again on the same folder skips what is there (resumable), and refuses a result whose draw or
+controller differs from the suite's. The leaderboard pools each row's draws x runs:
+
+* HVU survival by both estimators (:mod:`swarm_env.sim.stats`): Bernoulli and
+  Rao-Blackwellised, each with a layout-level (cluster, Student t over the draws) interval, and
+  the ratio of their interval widths on the same runs;
+* attackers destroyed, defenders lost (cluster intervals);
+* the paired difference of the row's per-run RB survivals to the best open-loop row's (the same
+  draws and P0 random numbers), clustered by draw;
+* compute: build once (s), build per draw (s, e.g. a per-draw plan), online per engagement (s).
+
+It is written as ``leaderboard.md``, ``leaderboard.json`` and ``leaderboard.png``. Families:
+``open_loop`` (stationary, per-draw Bernstein plans), ``closed_loop`` (greedy, screen, MPC) and
+``learned`` (run folders: trained on the task's *training* draws only; this module trains
+nothing itself and records what it was given).
+
+``calibrate`` (``swarm benchmark --calibrate``) scans one scenario field of one task on its
+*training* draws with one controller, and reports the HVU survival per value, so a task's
+parameter can be set to put the strongest open-loop row inside [0.2, 0.8] before the held-out
+evaluation (docs/benchmarks.md, "Calibration").
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from swarm_env.sim.tasks import Task, TaskDraw, draw_seeds
+
+from .config import ConfigError, format_validation_error, read_config
+from .runs import atomic_write_text, make_run_dir, write_json
+
+__all__ = ["SuiteConfig", "build_open_loop_plan", "calibrate", "leaderboard", "load_suite", "run_benchmark"]
+
+FAMILIES = ("open_loop", "closed_loop", "learned")
+_OPEN_LOOP_OPTIONS = {"mode", "order", "iters", "lr", "lr_final", "objective", "w_attackers", "w_defenders"}
+
+
+class BenchController(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    label: str
+    spec: str | None = None
+    open_loop: dict[str, Any] | None = None
+    family: Literal["open_loop", "closed_loop", "learned"] | None = None
+    tasks: list[str] | None = None  # only these tasks (None: all)
+
+    @model_validator(mode="after")
+    def _one(self) -> BenchController:
+        if (self.spec is None) == (self.open_loop is None):
+            raise ValueError(f"controller {self.label!r}: give exactly one of spec, open_loop")
+        if self.open_loop is not None and set(self.open_loop) - _OPEN_LOOP_OPTIONS:
+            raise ValueError(f"controller {self.label!r}: open_loop takes {sorted(_OPEN_LOOP_OPTIONS)}, "
+                             f"got {sorted(set(self.open_loop) - _OPEN_LOOP_OPTIONS)}")
+        return self
+
+    @property
+    def kind(self) -> str:
+        if self.family is not None:
+            return self.family
+        if self.open_loop is not None or self.spec == "stationary":
+            return "open_loop"
+        if self.spec in ("greedy", "screen") or (self.spec or "").split("?")[0].split(":")[0] in ("mpc", "plan"):
+            return "closed_loop"
+        return "learned"
+
+
+class SuiteConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = "suite"
+    runs: int = Field(20, ge=1, le=100_000)
+    draws: int = Field(4, ge=1, le=10_000)
+    draw_offset: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0)
+    dtype: Literal["float32", "float64"] = "float32"
+    tasks: list[dict[str, Any]]
+    controllers: list[BenchController]
+    note: str = ""
+
+    @model_validator(mode="after")
+    def _check(self) -> SuiteConfig:
+        names = [t.get("name") for t in self.tasks]
+        if len(set(names)) != len(names):
+            raise ValueError(f"tasks: names must be unique, got {names}")
+        labels = [c.label for c in self.controllers]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"controllers: labels must be unique, got {labels}")
+        for c in self.controllers:
+            for t in c.tasks or []:
+                if t not in names:
+                    raise ValueError(f"controller {c.label!r}: tasks names {t!r}, not a task of the suite ({names})")
+        return self
+
+    def task_objects(self) -> list[Task]:
+        return [Task(t, suite=self.name) for t in self.tasks]
+
+
+def load_suite(spec: Any, overrides: list[str] | None = None) -> SuiteConfig:
+    """A suite by name (``configs/suites/NAME.yaml``), path or dict, with ``--set`` overrides."""
+    data, source = read_config(spec, "suites", "suite", overrides)
+    try:
+        cfg = SuiteConfig(**data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, "suite", source, SuiteConfig, overrides)) from None
+    cfg.task_objects()  # every task checked before anything runs (TaskError names the field)
+    return cfg
+
+
+def _slug(label: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", label.lower()).strip("_")
+
+
+# -- controllers per draw ---------------------------------------------------------------------------
+def build_open_loop_plan(draw: TaskDraw, runs: int, options: dict[str, Any], dtype) -> tuple[Any, dict[str, Any]]:
+    """The per-draw open-loop Bernstein plan: from the draw's initial state (what an open-loop plan
+    may use), the best heuristic guess then ``iters`` projected-Adam iterations of the one loop
+    (:mod:`agents.optimizer`) in a deterministic mode; returns the controller for ``runs`` P0 runs
+    and its build info."""
+    import numpy as np
+    import torch
+
+    from agents.bernstein import basis
+    from agents.optimizer.guesses import best_guess
+    from agents.optimizer.loop import AdamState, adam_iterations
+    from agents.optimizer.objective import TrajectoryObjective
+    from agents.trajectory import TrajectoryController
+    from swarm_env import Simulator
+
+    o = {"mode": "P2", "order": 7, "iters": 10, "lr": 0.3, "lr_final": 0.03, "objective": "log_hazard",
+         "w_attackers": None, "w_defenders": 0.0, **options}
+    t0 = time.perf_counter()
+    sc = draw.scenario.replace(mode=o["mode"])
+    att, dfd = draw.layout(torch.float32)
+    sim = Simulator(sc, batch_size=1, seed=0, dtype=torch.float32)
+    state = sim.reset(attacker_pos=att, defender_pos=dfd)
+    obj = TrajectoryObjective.from_state(sc, state, o["mode"], int(o["order"]), dtype=torch.float32,
+                                         w_attackers=o["w_attackers"], w_defenders=o["w_defenders"],
+                                         objective=o["objective"], shared=False)
+    x0, labels = best_guess(obj)
+    j0, _, info0 = obj.evaluate(x0)
+    st = adam_iterations(obj, AdamState.start(x0, j0, info0), int(o["iters"]), float(o["lr"]), float(o["lr_final"]))
+    cp = obj.control_points(st.best_x)  # (1, M, n + 1, 3)
+    t = np.arange(sc.n_steps + 1) * sc.dt / sc.t_final
+    grid = np.einsum("tj,lmjc->tlmc", basis(cp.shape[2] - 1, np.clip(t, 0, 1)), cp)
+    grid = np.repeat(grid, runs, axis=1)
+    ctrl = TrajectoryController(torch.as_tensor(grid, dtype=dtype))
+    return ctrl, {"per_draw_build_s": time.perf_counter() - t0, "guess": labels, "iters": int(o["iters"]),
+                  "order": int(o["order"]), "plan_mode": o["mode"]}
+
+
+def _controller(entry: BenchController, draw: TaskDraw, runs: int, dtype, cache: dict[str, Any]) -> tuple[Any, dict]:
+    if entry.open_loop is not None:
+        return build_open_loop_plan(draw, runs, entry.open_loop, dtype)
+    from agents import resolve_controller
+
+    if entry.spec == "stationary":
+        return None, {}
+    t0 = time.perf_counter()
+    ctrl = resolve_controller(entry.spec, draw.scenario)
+    build = time.perf_counter() - t0
+    if entry.kind == "learned":  # built once (loaded), reused on every draw
+        cache.setdefault(entry.label, build)
+    return ctrl, {}
+
+
+def _result_path(out: Path, task: str, label: str, draw: TaskDraw) -> Path:
+    return out / "results" / _slug(task) / _slug(label) / f"{draw.label}.json"
+
+
+def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path, log=print) -> dict[str, Any]:
+    """One (task, controller, draw): evaluate (or reuse the saved result) and save it."""
+    import numpy as np
+    import torch
+
+    from .evaluation import evaluate_controller, summary
+
+    path = _result_path(out, draw.task, entry.label, draw)
+    ident = {"draw": draw.to_dict(), "scenario": draw.scenario.to_dict(), "controller": entry.model_dump(),
+             "runs": cfg.runs, "seed": cfg.seed, "dtype": cfg.dtype}
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("ident") != json.loads(json.dumps(ident)):
+            raise ConfigError(f"{path} holds a result for another draw or controller setting than the suite's: delete it "
+                              "or use another --out")
+        return saved
+    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
+    cache: dict[str, Any] = {}
+    ctrl, info = _controller(entry, draw, cfg.runs, dtype, cache)
+    att, dfd = draw.layout(dtype)
+    res = evaluate_controller(ctrl, draw.scenario, mode="P0", runs=cfg.runs, seed=cfg.seed, layout_seed=None,
+                              dtype=dtype, attacker_pos=att, defender_pos=dfd)
+    cost = res.get("controller_cost", {}) or {}
+    s = summary(res, curves=False)
+    per_run = {k: np.asarray(v, dtype=float).tolist() for k, v in res["per_run"].items()}
+    rec = {"ident": ident, "summary": s, "per_run": per_run, "wall_s": res["wall_s"],
+           "compute": {"build_once_s": cache.get(entry.label, 0.0), "per_draw_build_s": info.get("per_draw_build_s", 0.0),
+                       "online_s_per_engagement": float(cost.get("replan_s_per_engagement", 0.0) or 0.0)},
+           "build_info": {k: v for k, v in info.items() if k != "per_draw_build_s"}}
+    write_json(path, rec)
+    h, r = s["hvu_survival"], s["hvu_survival_rb"]
+    log(f"  {draw.task:<14} {entry.label:<26} {draw.label:<18} HVU {h['mean']:.3f}  RB {r['mean']:.3f}  "
+        f"({res['wall_s']:.1f} s eval{', %.1f s plan' % info['per_draw_build_s'] if 'per_draw_build_s' in info else ''})")
+    return json.loads(json.dumps(rec))
+
+
+# -- the leaderboard ---------------------------------------------------------------------------------
+def _row(task: Task, entry: BenchController, recs: list[dict[str, Any]]) -> dict[str, Any]:
+    import numpy as np
+
+    from swarm_env.sim.stats import cluster_interval, estimator_summary
+
+    alive = np.concatenate([r["per_run"]["hvu_alive"] for r in recs])
+    rb = np.concatenate([r["per_run"]["hvu_rb"] for r in recs])
+    att = np.concatenate([r["per_run"]["attackers_destroyed"] for r in recs])
+    dfd = np.concatenate([r["per_run"]["defenders_lost"] for r in recs])
+    clusters = np.concatenate([np.full(len(r["per_run"]["hvu_rb"]), i) for i, r in enumerate(recs)])
+    est = estimator_summary(alive, rb, clusters)
+
+    def clip(d: dict[str, float], hi: float | None = None) -> dict[str, float]:
+        # a probability (a count) stays in [0, 1] (>= 0): the t interval over few draws can pass its bounds
+        return {**d, "lo": max(0.0, d["lo"]), "hi": d["hi"] if hi is None else min(hi, d["hi"])}
+
+    est["bernoulli_layouts"], est["rao_blackwell_layouts"] = clip(est["bernoulli_layouts"], 1.0), clip(
+        est["rao_blackwell_layouts"], 1.0)
+    n_att = [r["ident"]["scenario"]["n_attackers"] for r in recs]
+    n_def = [r["ident"]["scenario"]["n_defenders"] for r in recs]
+    comp = [r["compute"] for r in recs]
+    return {
+        "task": task.name, "label": entry.label, "family": entry.kind, "draws": [r["ident"]["draw"]["label"] for r in recs],
+        "runs": int(alive.size), "runs_per_draw": int(recs[0]["ident"]["runs"]),
+        "hvu_survival": est["bernoulli_layouts"], "hvu_survival_rb": est["rao_blackwell_layouts"],
+        "hvu_survival_runs": est["bernoulli"], "hvu_survival_rb_runs": est["rao_blackwell"],
+        "variance": est["variance"], "width_ratio": est["width_ratio"],
+        "attackers_destroyed": clip(cluster_interval(att, clusters)), "defenders_lost": clip(cluster_interval(dfd, clusters)),
+        "n_attackers_mean": float(np.mean(n_att)), "n_defenders_mean": float(np.mean(n_def)),
+        "build_once_s": float(max(c["build_once_s"] for c in comp)),
+        "per_draw_build_s": float(np.mean([c["per_draw_build_s"] for c in comp])),
+        "online_s_per_engagement": float(np.mean([c["online_s_per_engagement"] for c in comp])),
+        "eval_wall_s": float(sum(r["wall_s"] for r in recs)),
+        "_rb": rb, "_clusters": clusters,
+    }
+
+
+def leaderboard(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Add, per task, the paired difference of every row to the best open-loop row (RB per run,
+    clustered by draw); drop the samples. Rows of one task must share the draws."""
+    import numpy as np
+
+    from swarm_env.sim.stats import paired_difference
+
+    out = []
+    for task in dict.fromkeys(r["task"] for r in rows):
+        group = [r for r in rows if r["task"] == task]
+        opens = [r for r in group if r["family"] == "open_loop"]
+        best = max(opens, key=lambda r: r["hvu_survival_rb"]["mean"]) if opens else None
+        for r in group:
+            r = dict(r)
+            if best is not None and r["draws"] == best["draws"]:
+                r["paired_difference_to_best_open_loop"] = paired_difference(r["_rb"], best["_rb"], r["_clusters"])
+                r["best_open_loop"] = best["label"]
+            r["non_saturated"] = bool(best is not None and 0.2 <= best["hvu_survival_rb"]["mean"] <= 0.8)
+            out.append({k: (float(v) if isinstance(v, np.floating) else v) for k, v in r.items() if not k.startswith("_")})
+    return out
+
+
+def leaderboard_markdown(rows: list[dict[str, Any]], cfg: SuiteConfig, tasks: list[Task]) -> str:
+    def iv(d: dict[str, float], fmt: str = ".3f") -> str:
+        return f"{d['mean']:{fmt}} [{d['lo']:{fmt}}, {d['hi']:{fmt}}]"
+
+    def secs(v: float) -> str:
+        return "-" if not v or v < 0.01 else (f"{v:.0f}" if v >= 10 else f"{v:.2g}")
+
+    lines = [f"Suite `{cfg.name}`: P0, {cfg.runs} runs per draw, seed {cfg.seed}; intervals 95 %, over the draws "
+             "(Student t; draws are the random effect). RB: Rao-Blackwellised HVU survival; Bernoulli: fraction of runs "
+             "the HVU lives. Paired difference: RB per run minus the best open-loop row's, same draws and P0 numbers.", ""]
+    by_task = {t.name: t for t in tasks}
+    for task in dict.fromkeys(r["task"] for r in rows):
+        group = [r for r in rows if r["task"] == task]
+        t = by_task.get(task)
+        desc = t.describe() if t else {}
+        bodies = desc.get("bodies", ["?", "?"])
+        lines.append(f"### {task} ({bodies[0]}-{bodies[1]} bodies, {len(group[0]['draws'])} held-out draws)")
+        lines.append("")
+        lines.append("| controller | family | HVU survival, RB | HVU survival, Bernoulli | RB/Bernoulli width | "
+                     "paired diff. to best open loop | attackers destroyed | defenders lost | build once (s) | "
+                     "build per draw (s) | online per engagement (s) |")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in sorted(group, key=lambda r: -r["hvu_survival_rb"]["mean"]):
+            d = r.get("paired_difference_to_best_open_loop")
+            diff = "-" if d is None else ("reference" if r["label"] == r["best_open_loop"] else iv(d, "+.3f"))
+            wr = "-" if r["width_ratio"] is None else f"{r['width_ratio']:.2f}"
+            lines.append(f"| {r['label']} | {r['family']} | {iv(r['hvu_survival_rb'])} | {iv(r['hvu_survival'])} | {wr} | "
+                         f"{diff} | {iv(r['attackers_destroyed'], '.1f')} | {iv(r['defenders_lost'], '.1f')} | "
+                         f"{secs(r['build_once_s'])} | {secs(r['per_draw_build_s'])} | {secs(r['online_s_per_engagement'])} |")
+        sat = group[0]["non_saturated"]
+        lines.append("")
+        lines.append(f"Best open-loop row in [0.2, 0.8]: {'yes' if sat else 'no'}.")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_leaderboard(rows: list[dict[str, Any]], path: Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks), 0.42 * max(
+        len([r for r in rows if r["task"] == t]) for t in tasks) + 2.2), squeeze=False)
+    colours = {"open_loop": "#4C72B0", "closed_loop": "#DD8452", "learned": "#55A868"}
+    for ax, task in zip(axes[0], tasks):
+        group = sorted([r for r in rows if r["task"] == task], key=lambda r: r["hvu_survival_rb"]["mean"])
+        y = np.arange(len(group))
+        for key, dy, alpha, hatch in (("hvu_survival_rb", -0.18, 0.9, ""), ("hvu_survival", 0.18, 0.45, "//")):
+            m = np.array([r[key]["mean"] for r in group])
+            lo = np.array([r[key]["lo"] for r in group])
+            hi = np.array([r[key]["hi"] for r in group])
+            ax.barh(y + dy, m, height=0.36, xerr=np.clip(np.stack([m - lo, hi - m]), 0, None), capsize=2,
+                    color=[colours[r["family"]] for r in group], alpha=alpha, hatch=hatch, edgecolor="0.3", lw=0.5)
+        ax.axvspan(0.2, 0.8, color="0.9", zorder=-1)
+        ax.set_yticks(y, [r["label"] for r in group], fontsize=8)
+        ax.set_xlim(0, 1.05)
+        ax.set_xlabel("HVU survival at t_f (solid: RB, hatched: Bernoulli)", fontsize=8)
+        ax.set_title(task, fontsize=10)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours.values()]
+    fig.legend(handles, list(colours), loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_benchmark(cfg: SuiteConfig, out: str | Path, *, tasks: list[str] | None = None,
+                  controllers: list[str] | None = None, param_seeds: list[int] | None = None,
+                  layout_seeds: list[int] | None = None, log=print) -> dict[str, Any]:
+    """Evaluate every (task, controller, draw) not yet in ``out`` and write the leaderboard."""
+    import os
+
+    out = Path(out)
+    all_tasks = cfg.task_objects()
+    names = [t.name for t in all_tasks]
+    for t in tasks or []:
+        if t not in names:
+            raise ConfigError(f"--tasks: {t!r} is not a task of suite {cfg.name!r} ({names})")
+    labels = [c.label for c in cfg.controllers]
+    for c in controllers or []:
+        if c not in labels:
+            raise ConfigError(f"--controllers: {c!r} is not a controller of suite {cfg.name!r} ({labels})")
+    chosen = [t for t in all_tasks if not tasks or t.name in tasks]
+    entries = [c for c in cfg.controllers if not controllers or c.label in controllers]
+    make_run_dir(out, {"benchmark": cfg.model_dump(), "tasks": [t.describe() for t in chosen],
+                       "param_seeds": param_seeds, "layout_seeds": layout_seeds}, seed=cfg.seed)
+    t_start = time.perf_counter()
+    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    rows: list[dict[str, Any]] = []
+    for task in chosen:
+        if param_seeds or layout_seeds:
+            default = draw_seeds(cfg.draws, cfg.draw_offset)
+            draws = task.draws(param_seeds or default, layout_seeds or default)
+        else:
+            draws = task.heldout_draws(cfg.draws, cfg.draw_offset)
+        if not all(d.heldout for d in draws):
+            log(f"  note: {task.name}: some named draws are training draws (seeds below the held-out range)")
+        for entry in entries:
+            if entry.tasks is not None and task.name not in entry.tasks:
+                continue
+            recs = [run_cell(entry, d, cfg, out, log) for d in draws]
+            rows.append(_row(task, entry, recs))
+    board = leaderboard(rows)
+    wall = time.perf_counter() - t_start
+    load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    md = leaderboard_markdown(board, cfg, chosen)
+    md += f"\nWall time of this invocation {wall:.0f} s (cells already saved are reused); load average {load0} -> {load1}.\n"
+    atomic_write_text(out / "leaderboard.md", md)
+    write_json(out / "leaderboard.json", {"suite": cfg.model_dump(), "rows": board, "wall_s": wall,
+                                          "load_average": [load0, load1]})
+    if board:
+        plot_leaderboard(board, out / "leaderboard.png", title=f"suite {cfg.name}: P0 HVU survival on held-out draws")
+    log("\n" + md)
+    return {"rows": board, "markdown": md, "wall_s": wall}
+
+
+# -- calibration ------------------------------------------------------------------------------------
+def calibrate(cfg: SuiteConfig, task_name: str, field: str, values: list[float], controller: str, draws: int,
+              out: str | Path | None = None, log=print) -> dict[str, Any]:
+    """HVU survival (RB, pooled over ``draws`` training draws) of ``controller`` on task ``task_name``
+    with the scenario field ``field`` fixed at each of ``values`` (training draws only: calibrating
+    on the held-out draws would fit the task to them)."""
+    import numpy as np
+
+    from swarm_env.sim.tasks import training_only
+
+    base = {t["name"]: t for t in cfg.tasks}
+    if task_name not in base:
+        raise ConfigError(f"--calibrate: {task_name!r} is not a task of suite {cfg.name!r} ({sorted(base)})")
+    entry = {c.label: c for c in cfg.controllers}.get(controller)
+    if entry is None:
+        raise ConfigError(f"--calibrate-controller: {controller!r} is not a controller of suite {cfg.name!r}")
+    out = Path(out) if out is not None else None
+    table = []
+    for v in values:
+        data = dict(base[task_name])
+        if field in ("attackers", "defenders", "distance", "spread", "defender_radius", "defender_cap_angle"):
+            data[field] = v
+        else:
+            data["params"] = {**dict(data.get("params") or {}), field: v}
+        task = Task(data, suite=cfg.name)
+        ds = training_only(task.training_draws(draws), "calibrate")
+        folder = out / f"{_slug(field)}_{v:g}" if out is not None else Path(".")
+        if out is None:
+            import tempfile
+
+            folder = Path(tempfile.mkdtemp(prefix="calibrate_"))
+        recs = [run_cell(entry, d, cfg, folder, log) for d in ds]
+        rb = np.concatenate([r["per_run"]["hvu_rb"] for r in recs])
+        table.append({"value": v, "hvu_survival_rb": float(rb.mean()),
+                      "by_draw": [float(np.mean(r["per_run"]["hvu_rb"])) for r in recs]})
+        log(f"  {task_name}: {field} = {v:g}: {controller} HVU survival (RB) {rb.mean():.3f} over {draws} training draws")
+    best = min(table, key=lambda r: abs(r["hvu_survival_rb"] - 0.5))
+    res = {"task": task_name, "field": field, "controller": controller, "draws": draws, "runs": cfg.runs,
+           "table": table, "closest_to_half": best["value"]}
+    if out is not None:
+        write_json(out / "calibration.json", res)
+    log(f"  closest to 0.5: {field} = {best['value']:g}")
+    return res
