@@ -223,8 +223,9 @@ def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path
            "build_info": {k: v for k, v in info.items() if k != "per_draw_build_s"}}
     write_json(path, rec)
     h, r = s["hvu_survival"], s["hvu_survival_rb"]
+    plan = f", {info['per_draw_build_s']:.1f} s plan" if "per_draw_build_s" in info else ""
     log(f"  {draw.task:<14} {entry.label:<26} {draw.label:<18} HVU {h['mean']:.3f}  RB {r['mean']:.3f}  "
-        f"({res['wall_s']:.1f} s eval{', %.1f s plan' % info['per_draw_build_s'] if 'per_draw_build_s' in info else ''})")
+        f"({res['wall_s']:.1f} s eval{plan})")
     return json.loads(json.dumps(rec))
 
 
