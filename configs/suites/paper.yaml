@@ -1,0 +1,62 @@
+# The paper-scale suite (issue 27): three tasks of >= 100 bodies and one small task.
+# Budget (this machine: 2 shared cores): dt = 0.1 in every task (t_final 60 s), 3 held-out
+# draws x 10 P0 runs, open-loop plans of 5 iterations (order 5). Raise them for a real budget:
+#   swarm benchmark --suite paper --set runs=50 --draws 20 --out runs/benchmark/paper_big
+# Calibration (docs/benchmarks.md): the defenders' fire rate lambda_d of each paper-scale task was
+# chosen with `swarm benchmark --suite paper --calibrate TASK --field lambda_d --values ...
+#   --calibrate-controller LABEL` on training draws.
+name: paper
+runs: 10
+draws: 3
+seed: 0
+tasks:
+  - name: small_20v5
+    note: the small scenario's weapons, the swarm's approach and size drawn
+    scenario: small_20v5
+    attackers: [16, 24]
+    defenders: 5
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [8, 12]
+    params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+  - name: paper_100v25
+    note: the paper's 100 v 25 with nominal defenders (range sigma_d = sigma_a); lambda_d calibrated
+    scenario: paper_100v25
+    attackers: [90, 110]
+    defenders: 25
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [8, 12]
+    params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], sigma_d: 2.0, lambda_d: 0.05, k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+  - name: paper_50v50
+    note: 50 v 50, nominal weapons on both sides; lambda_d calibrated
+    scenario: paper_50v50
+    attackers: [45, 55]
+    defenders: 50
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [8, 12]
+    params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], sigma_d: 2.0, lambda_d: 0.02, k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+  - name: swarm_240v40
+    note: a 240-attacker swarm against 40 defenders of the paper's 1.5 x range; lambda_d calibrated
+    scenario: paper_100v25
+    attackers: [220, 260]
+    defenders: 40
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [10, 14]
+    params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], sigma_d: 3.0, lambda_d: 0.05, k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+controllers:
+  - {label: stationary, spec: stationary}
+  - {label: greedy, spec: greedy}
+  - {label: screen, spec: screen}
+  - {label: "open-loop Bernstein (P2)", open_loop: {mode: P2, iters: 5, order: 5}}
+  - {label: MPC, spec: "mpc", tasks: [small_20v5]}
