@@ -360,8 +360,10 @@ def plot_leaderboard(rows: list[dict[str, Any]], path: Path, title: str = "") ->
 
 def run_benchmark(cfg: SuiteConfig, out: str | Path, *, tasks: list[str] | None = None,
                   controllers: list[str] | None = None, param_seeds: list[int] | None = None,
-                  layout_seeds: list[int] | None = None, log=print) -> dict[str, Any]:
-    """Evaluate every (task, controller, draw) not yet in ``out`` and write the leaderboard."""
+                  layout_seeds: list[int] | None = None, only_saved: bool = False, log=print) -> dict[str, Any]:
+    """Evaluate every (task, controller, draw) not yet in ``out`` and write the leaderboard
+    (``only_saved``: evaluate nothing, the leaderboard of the saved cells; a row with a missing
+    draw is left out and listed under "not run")."""
     import os
 
     out = Path(out)
@@ -376,11 +378,13 @@ def run_benchmark(cfg: SuiteConfig, out: str | Path, *, tasks: list[str] | None 
             raise ConfigError(f"--controllers: {c!r} is not a controller of suite {cfg.name!r} ({labels})")
     chosen = [t for t in all_tasks if not tasks or t.name in tasks]
     entries = [c for c in cfg.controllers if not controllers or c.label in controllers]
-    make_run_dir(out, {"benchmark": cfg.model_dump(), "tasks": [t.describe() for t in chosen],
-                       "param_seeds": param_seeds, "layout_seeds": layout_seeds}, seed=cfg.seed)
+    if not only_saved:
+        make_run_dir(out, {"benchmark": cfg.model_dump(), "tasks": [t.describe() for t in chosen],
+                           "param_seeds": param_seeds, "layout_seeds": layout_seeds}, seed=cfg.seed)
     t_start = time.perf_counter()
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     rows: list[dict[str, Any]] = []
+    missing: list[str] = []
     for task in chosen:
         if param_seeds or layout_seeds:
             default = draw_seeds(cfg.draws, cfg.draw_offset)
@@ -392,15 +396,22 @@ def run_benchmark(cfg: SuiteConfig, out: str | Path, *, tasks: list[str] | None 
         for entry in entries:
             if entry.tasks is not None and task.name not in entry.tasks:
                 continue
+            if only_saved:
+                gone = [d.label for d in draws if not _result_path(out, task.name, entry.label, d).exists()]
+                if gone:
+                    missing.append(f"{task.name} / {entry.label}: draws {', '.join(gone)} not evaluated")
+                    continue
             recs = [run_cell(entry, d, cfg, out, log) for d in draws]
             rows.append(_row(task, entry, recs))
     board = leaderboard(rows)
     wall = time.perf_counter() - t_start
     load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     md = leaderboard_markdown(board, cfg, chosen)
+    if missing:
+        md += "\nNot run (no saved result):\n\n" + "".join(f"- {m}\n" for m in missing)
     md += f"\nWall time of this invocation {wall:.0f} s (cells already saved are reused); load average {load0} -> {load1}.\n"
     atomic_write_text(out / "leaderboard.md", md)
-    write_json(out / "leaderboard.json", {"suite": cfg.model_dump(), "rows": board, "wall_s": wall,
+    write_json(out / "leaderboard.json", {"suite": cfg.model_dump(), "rows": board, "wall_s": wall, "not_run": missing,
                                           "load_average": [load0, load1]})
     if board:
         plot_leaderboard(board, out / "leaderboard.png", title=f"suite {cfg.name}: P0 HVU survival on held-out draws")

@@ -43,6 +43,11 @@ def test_leaderboard_files_rows_and_resume(tmp_path):
     assert again["rows"][0]["hvu_survival_rb"] == res["rows"][0]["hvu_survival_rb"]
     with pytest.raises(ConfigError, match="another draw or controller"):
         run_benchmark(_suite(runs=7), tmp_path, log=lambda *_: None)
+    more = _suite(controllers=[{"label": "stationary", "spec": "stationary"}, {"label": "greedy", "spec": "greedy"},
+                               {"label": "screen", "spec": "screen"}])
+    saved_only = run_benchmark(more, tmp_path, only_saved=True, log=lambda *_: None)
+    assert [r["label"] for r in saved_only["rows"]] == ["stationary", "greedy"]
+    assert "tiny / screen: draws" in saved_only["markdown"] and not (tmp_path / "results" / "tiny" / "screen").exists()
     md = (tmp_path / "leaderboard.md").read_text()
     assert "HVU survival, RB" in md and "paired diff. to best open loop" in md
 

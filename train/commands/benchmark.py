@@ -34,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(defenders, distance, ...)")
     p.add_argument("--values", default=None, help="with --calibrate: comma-separated values of --field")
     p.add_argument("--calibrate-controller", default=None, help="with --calibrate: the controller label to scan with")
+    p.add_argument("--only-saved", action="store_true", help="evaluate nothing: the leaderboard of the results saved "
+                   "in --out (rows with a missing draw are listed as not run)")
     p.add_argument("--out", help="output folder (default runs/benchmark/SUITE); saved results are reused")
     add_threads(p)
     add_no_progress(p)
@@ -71,6 +73,6 @@ def run(args: argparse.Namespace) -> int:
     ps = parse_seed_list(args.param_seeds, "--param-seeds") if args.param_seeds else None
     ls = parse_seed_list(args.layout_seeds, "--layout-seeds") if args.layout_seeds else None
     args.on_interrupt = f"results so far are in {out / 'results'}; run the same command again to resume"
-    run_benchmark(cfg, out, tasks=args.tasks, controllers=args.controllers, param_seeds=ps, layout_seeds=ls)
+    run_benchmark(cfg, out, tasks=args.tasks, controllers=args.controllers, param_seeds=ps, layout_seeds=ls, only_saved=args.only_saved)
     print(f"wrote {out / 'leaderboard.md'}, {out / 'leaderboard.json'} and {out / 'leaderboard.png'}")
     return 0
