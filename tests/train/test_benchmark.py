@@ -21,6 +21,7 @@ def _suite(**kw):
     return load_suite(data)
 
 
+@pytest.mark.slow
 def test_leaderboard_files_rows_and_resume(tmp_path):
     cfg = _suite()
     res = run_benchmark(cfg, tmp_path, log=lambda *_: None)
