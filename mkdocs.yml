@@ -99,6 +99,7 @@ nav:
   - Closed loop: closed-loop.md
   - Comparisons and sweeps:
       - Comparisons: comparisons.md
+      - Leaderboard (task distributions): leaderboard.md
       - Parameter sweeps: sweeps.md
   - Command line: cli.md
   - Benchmarks and performance:

@@ -23,7 +23,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FLOORS = {"swarm_env": 0, "agents": 1, "train": 2}
 # a command module and the library module it runs share a name: the same concept
-SAME_CONCEPT = {"compare.py", "sweep.py", "render.py"}
+SAME_CONCEPT = {"compare.py", "sweep.py", "render.py", "benchmark.py"}
 
 
 def _modname(path: Path) -> str:

@@ -345,6 +345,7 @@ def plot_leaderboard(rows: list[dict[str, Any]], path: Path, title: str = "") ->
             hi = np.array([r[key]["hi"] for r in group])
             ax.barh(y + dy, m, height=0.36, xerr=np.clip(np.stack([m - lo, hi - m]), 0, None), capsize=2,
                     color=[colours[r["family"]] for r in group], alpha=alpha, hatch=hatch, edgecolor="0.3", lw=0.5)
+            ax.plot(m, y + dy, "|", color="0.15", ms=7)  # the mean, visible at 0 too
         ax.axvspan(0.2, 0.8, color="0.9", zorder=-1)
         ax.set_yticks(y, [r["label"] for r in group], fontsize=8)
         ax.set_xlim(0, 1.05)
