@@ -282,7 +282,8 @@ def leaderboard(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         for r in group:
             r = dict(r)
             if best is not None and r["draws"] == best["draws"]:
-                r["paired_difference_to_best_open_loop"] = paired_difference(r["_rb"], best["_rb"], r["_clusters"])
+                d = paired_difference(r["_rb"], best["_rb"], r["_clusters"])  # a difference of probabilities: in [-1, 1]
+                r["paired_difference_to_best_open_loop"] = {**d, "lo": max(-1.0, d["lo"]), "hi": min(1.0, d["hi"])}
                 r["best_open_loop"] = best["label"]
             r["non_saturated"] = bool(best is not None and 0.2 <= best["hvu_survival_rb"]["mean"] <= 0.8)
             out.append({k: (float(v) if isinstance(v, np.floating) else v) for k, v in r.items() if not k.startswith("_")})
