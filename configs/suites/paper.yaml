@@ -2,9 +2,10 @@
 # Budget (this machine: 2 shared cores): dt = 0.1 in every task (t_final 60 s), 3 held-out
 # draws x 10 P0 runs, open-loop plans of 5 iterations (order 5). Raise them for a real budget:
 #   swarm benchmark --suite paper --set runs=50 --draws 20 --out runs/benchmark/paper_big
-# Calibration (docs/benchmarks.md): the defenders' fire rate lambda_d of each paper-scale task was
-# chosen with `swarm benchmark --suite paper --calibrate TASK --field lambda_d --values ...
-#   --calibrate-controller LABEL` on training draws.
+# NOT YET CALIBRATED (docs/leaderboard.md, "Calibration"): on 2 held-out draws the best open-loop
+# row is 0.949 (paper_100v25), 0.653 (paper_50v50), 1.000 (swarm_240v40). Scan on training draws:
+#   swarm benchmark --suite paper --calibrate TASK --field sigma_a --values 3,4,5 \
+#     --calibrate-controller "open-loop Bernstein (P2)" --set runs=8 --draws 2
 name: paper
 runs: 10
 draws: 3
@@ -22,7 +23,7 @@ tasks:
     params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], k_leader: [4.5, 5.5]}
     overrides: {dt: 0.1}
   - name: paper_100v25
-    note: the paper's 100 v 25 with nominal defenders (range sigma_d = sigma_a); lambda_d calibrated
+    note: the paper's 100 v 25 with nominal defenders (range sigma_d = sigma_a); lambda_d to calibrate
     scenario: paper_100v25
     attackers: [90, 110]
     defenders: 25
@@ -33,7 +34,7 @@ tasks:
     params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], sigma_d: 2.0, lambda_d: 0.05, k_leader: [4.5, 5.5]}
     overrides: {dt: 0.1}
   - name: paper_50v50
-    note: 50 v 50, nominal weapons on both sides; lambda_d calibrated
+    note: 50 v 50, nominal weapons on both sides; lambda_d to calibrate
     scenario: paper_50v50
     attackers: [45, 55]
     defenders: 50
@@ -44,7 +45,7 @@ tasks:
     params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], sigma_d: 2.0, lambda_d: 0.02, k_leader: [4.5, 5.5]}
     overrides: {dt: 0.1}
   - name: swarm_240v40
-    note: a 240-attacker swarm against 40 defenders of the paper's 1.5 x range; lambda_d calibrated
+    note: a 240-attacker swarm against 40 defenders of the paper's 1.5 x range; lambda_d to calibrate
     scenario: paper_100v25
     attackers: [220, 260]
     defenders: 40
