@@ -1,0 +1,60 @@
+# The paper suite with the attackers' range sigma_a set from the open-loop calibration scan
+# (docs/leaderboard.md, "Calibration": one training draw, 8 P0 runs per value):
+#   paper_100v25 sigma_a 2.45 (open-loop 0.284 on training draw 1000), paper_50v50 sigma_a 3.25
+#   (0.474), swarm_240v40 sigma_a 2.4 (bracketed only: 1.0 at [1.8, 2.2], 0.000 at 2.6).
+# Held-out evaluation of this suite: see docs/leaderboard.md (what ran, what did not).
+name: paper_calibrated
+runs: 10
+draws: 3
+seed: 0
+tasks:
+  - name: small_20v5
+    note: the small scenario's weapons, the swarm's approach and size drawn
+    scenario: small_20v5
+    attackers: [16, 24]
+    defenders: 5
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [8, 12]
+    params: {lambda_a: [0.045, 0.055], sigma_a: [1.8, 2.2], k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+  - name: paper_100v25
+    note: the paper's 100 v 25 with nominal defenders (range sigma_d = sigma_a); lambda_d to calibrate
+    scenario: paper_100v25
+    attackers: [90, 110]
+    defenders: 25
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [8, 12]
+    params: {lambda_a: [0.045, 0.055], sigma_a: 2.45, sigma_d: 2.0, lambda_d: 0.05, k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+  - name: paper_50v50
+    note: 50 v 50, nominal weapons on both sides; lambda_d to calibrate
+    scenario: paper_50v50
+    attackers: [45, 55]
+    defenders: 50
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [8, 12]
+    params: {lambda_a: [0.045, 0.055], sigma_a: 3.25, sigma_d: 2.0, lambda_d: 0.02, k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+  - name: swarm_240v40
+    note: a 240-attacker swarm against 40 defenders of the paper's 1.5 x range; lambda_d to calibrate
+    scenario: paper_100v25
+    attackers: [220, 260]
+    defenders: 40
+    azimuth: [-30, 30]
+    elevation: [-10, 15]
+    distance: [30, 40]
+    spread: [10, 14]
+    params: {lambda_a: [0.045, 0.055], sigma_a: 2.4, sigma_d: 3.0, lambda_d: 0.05, k_leader: [4.5, 5.5]}
+    overrides: {dt: 0.1}
+controllers:
+  - {label: stationary, spec: stationary}
+  - {label: greedy, spec: greedy}
+  - {label: screen, spec: screen}
+  - {label: "open-loop Bernstein (P2)", open_loop: {mode: P2, iters: 5, order: 5}}
+  - {label: MPC, spec: "mpc", tasks: [small_20v5]}
