@@ -349,6 +349,9 @@ def _check_second_process_loads_the_package(mode: str, tol: float = 1e-5) -> int
     return d["built"]
 
 
+# a cold ahead-of-time build in a subprocess (85 s on 2 cores at load 1): behind the slow marker, like the
+# real background-build test; the switch itself is tested with a stand-in builder in the default run
+@pytest.mark.slow
 def test_a_second_process_loads_the_package_and_reproduces_the_episode():
     """The key of test_step_many.py's compiled tests (P0, B = 1, 3 steps, the defenders' readout), in
     the user's cache: built by the first run of the suite on a machine, loaded ever after."""

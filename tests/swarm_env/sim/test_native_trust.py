@@ -43,7 +43,9 @@ USE = """
 
 
 def _run(code: str, **env: str) -> subprocess.CompletedProcess:
-    full = {**os.environ, **env}
+    # the pair kernel's library only: the fused step's library goes through the same build and trust
+    # functions (kernels/native.py: build, open_verified), and building it too doubles each case's time
+    full = {**os.environ, "SWARM_NO_NATIVE_STEP": "1", **env}
     return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=full, capture_output=True, text=True,
                           timeout=300)
 
