@@ -61,8 +61,10 @@ Rewards
 -------
 One team reward, the same for every agent: ``r = Q_0(after) - Q_0(before)`` per decision, so the
 undiscounted episode sum is ``-(1 - Q_0(t_f))`` (minus the probability that the HVU is
-destroyed; in P0 -1 when it is destroyed, else 0); with ``reward="log_survival"`` (P1-P3) the HVU's
-term is ``log Q_0(after) - log Q_0(before)`` instead. Optional shaping:
+destroyed; in P0 -1 when it is destroyed, else 0); with ``reward="log_survival"`` the HVU's term is
+``log Q_0(after) - log Q_0(before)`` instead (in P0: of the HVU's conditional survival along the
+realised path, no coin flip; ``"conditional_survival"`` its change, whose episode sum is unbiased for
+P0 survival minus 1: :mod:`swarm_env.envs.episode`). Optional shaping:
 ``+ shaping_attackers * (decrease of sum of attacker Q) - shaping_defenders * (decrease of sum of
 defender Q)`` (default weights 0).
 
@@ -110,8 +112,9 @@ max_cycles=None, obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None,
 * ``action_repeat``: physics steps per decision (default ``round(0.5 / dt)``).
 * ``k_attackers``, ``k_defenders``: observation sizes.
 * ``shaping_attackers``, ``shaping_defenders``: reward weights.
-* ``reward``: "survival" (the HVU's term is the change of Q_0) or "log_survival" (the change of
-  log Q_0, whose episode sum is log Q_0(t_f); P1-P3 only).
+* ``reward``: "survival" (the HVU's term is the change of Q_0), "log_survival" (the change of
+  log Q_0, whose episode sum is log Q_0(t_f); in P0 of the HVU's conditional survival along the path)
+  or "conditional_survival" (P0: the change of that conditional survival).
 * ``max_cycles``: truncate after this many decisions.
 * ``obs_clip``: scaled positions and velocities are clipped to +-obs_clip.
 * ``device``, ``dtype``: of the simulator (torch device, float32 or float64).
