@@ -70,8 +70,6 @@ _ARCH_FLAGS = ["-march=native", "-mrecip"]
 # below this many pair evaluations per thread (B N (N + M)) the thread start costs more than it saves
 _PAIRS_PER_THREAD = 150_000
 
-_lock = threading.Lock()
-_state: dict = {"lib": None, "tried": False, "reason": "not built yet"}
 
 
 def cache_dir() -> Path:
@@ -289,30 +287,68 @@ _P = ctypes.c_void_p
 _I64 = ctypes.c_int64
 
 
-def _load() -> ctypes.CDLL | None:
-    with _lock:
-        if _state["tried"]:
-            return _state["lib"]
-        _state["tried"] = True
-        if os.environ.get("SWARM_NO_NATIVE"):
-            _state["reason"] = "disabled by SWARM_NO_NATIVE"
-            return None
-        try:
-            lib = load_verified(build())
-            if lib.swarm_pairs_abi() != _ABI:
-                raise RuntimeError("the cached library has another ABI version")
-            for suf in ("_f32", "_f64"):
-                getattr(lib, "pairs_forward" + suf).argtypes = [_P, _I64, _I64, _I64, *[_P] * 11, ctypes.c_int]
-                getattr(lib, "pairs_backward" + suf).argtypes = [_P, _I64, _I64, _I64, *[_P] * 18, ctypes.c_int]
-                getattr(lib, "pairs_forward" + suf).restype = ctypes.c_int
-                getattr(lib, "pairs_backward" + suf).restype = ctypes.c_int
-        except (OSError, RuntimeError, AttributeError) as e:
-            _state["reason"] = f"unavailable: {e}"
-            log.warning("swarm_env: the native pair kernel is unavailable (%s); using the torch kernel "
-                        "(same results, slower). Set SWARM_NO_NATIVE=1 to skip the build.", e)
-            return None
-        _state["lib"], _state["reason"] = lib, "in use"
+class NativeLibrary:
+    """One native library of this package: built on first use (:func:`build` of ``prefix``), loaded
+    under the trust rule (:func:`load_verified`), its ABI version checked and its functions declared
+    (``declare(lib)``); where any of it fails, ``None`` with the reason (one warning naming what runs
+    instead). The pair kernel and the fused step each have one."""
+
+    def __init__(self, prefix: str, what: str, fallback: str, abi_symbol: str, abi: int, declare) -> None:
+        self.prefix, self.what, self.fallback = prefix, what, fallback
+        self.abi_symbol, self.abi, self.declare = abi_symbol, abi, declare
+        self._lock = threading.Lock()
+        self.lib: ctypes.CDLL | None = None
+        self.tried, self.reason = False, "not built yet"
+
+    def load(self) -> ctypes.CDLL | None:
+        with self._lock:
+            if self.tried:
+                return self.lib
+            self.tried = True
+            if os.environ.get("SWARM_NO_NATIVE"):
+                self.reason = "disabled by SWARM_NO_NATIVE"
+                return None
+            try:
+                lib = load_verified(build(self.prefix))
+                if getattr(lib, self.abi_symbol)() != self.abi:
+                    raise RuntimeError("the cached library has another ABI version")
+                self.declare(lib)
+            except (OSError, RuntimeError, AttributeError) as e:
+                self.reason = f"unavailable: {e}"
+                log.warning("swarm_env: the %s is unavailable (%s); using the %s (same results, slower). "
+                            "Set SWARM_NO_NATIVE=1 to skip the build.", self.what, e, self.fallback)
+                return None
+            self.lib, self.reason = lib, "in use"
+            return lib
+
+    def get(self) -> ctypes.CDLL:
+        """The loaded library, or a RuntimeError with the reason it is not there."""
+        lib = self.load()
+        if lib is None:
+            raise RuntimeError(f"the {self.what} is not available ({self.reason})")
         return lib
+
+    def available(self) -> bool:
+        """Whether the library is built and loaded (builds it on the first call)."""
+        return self.load() is not None
+
+    def status(self) -> str:
+        """Why the library is or is not in use ("in use", "disabled by ...", "unavailable: ...")."""
+        self.load()
+        return self.reason
+
+    def reset(self) -> None:
+        """Forget the loaded library (tests; the next call loads or builds it again)."""
+        with self._lock:
+            self.lib, self.tried, self.reason = None, False, "not built yet"
+
+
+def _declare_pairs(lib: ctypes.CDLL) -> None:
+    for suf in ("_f32", "_f64"):
+        getattr(lib, "pairs_forward" + suf).argtypes = [_P, _I64, _I64, _I64, *[_P] * 11, ctypes.c_int]
+        getattr(lib, "pairs_backward" + suf).argtypes = [_P, _I64, _I64, _I64, *[_P] * 18, ctypes.c_int]
+        getattr(lib, "pairs_forward" + suf).restype = ctypes.c_int
+        getattr(lib, "pairs_backward" + suf).restype = ctypes.c_int
 
 
 # the verified files of the loaded libraries stay open: dlopen knows a library by the name it was
@@ -340,21 +376,8 @@ def refused(path: Path):
     raise RuntimeError(f"{path} does not pass the checks for a library to load")
 
 
-def available() -> bool:
-    """Whether the native kernel is built and loaded (builds it on the first call)."""
-    return _load() is not None
-
-
-def status() -> str:
-    """Why the native kernel is or is not in use ("in use", "disabled by ...", "unavailable: ...")."""
-    _load()
-    return _state["reason"]
-
-
-def _reset() -> None:
-    """Forget the loaded library (tests; the next call loads or builds it again)."""
-    with _lock:
-        _state.update(lib=None, tried=False, reason="not built yet")
+_PAIRS = NativeLibrary("pairs", "native pair kernel", "torch kernel", "swarm_pairs_abi", _ABI, _declare_pairs)
+_load, _library, available, status, _reset = _PAIRS.load, _PAIRS.get, _PAIRS.available, _PAIRS.status, _PAIRS.reset
 
 
 _PRM_CACHE: dict = {}
@@ -478,13 +501,6 @@ def backward(p, ins, g_force, g_log_att, g_log_def, g_log_hvu):
     if rc:
         raise MemoryError("native pair kernel: out of memory for its work space")
     return outs
-
-
-def _library() -> ctypes.CDLL:
-    lib = _load()
-    if lib is None:
-        raise RuntimeError(f"the native pair kernel is not available ({_state['reason']})")
-    return lib
 
 
 class PairKernel(torch.autograd.Function):

@@ -46,7 +46,6 @@ from __future__ import annotations
 import ctypes
 import math
 import os
-import threading
 from dataclasses import dataclass
 
 import torch
@@ -68,63 +67,23 @@ DRAWS_BUDGET = 4 << 20
 # below this many pair evaluations per thread (B n N (N + M)) the thread start costs more than it saves
 _PAIRS_PER_THREAD = 150_000
 
-_lock = threading.Lock()
-_state: dict = {"lib": None, "tried": False, "reason": "not built yet"}
 # SWARM_NO_NATIVE_STEP=1: the torch step around the native pair kernel (A/B runs of whole commands)
 _ENABLED = {"on": not os.environ.get("SWARM_NO_NATIVE_STEP")}
 
 
-def _load() -> ctypes.CDLL | None:
-    with _lock:
-        if _state["tried"]:
-            return _state["lib"]
-        _state["tried"] = True
-        if os.environ.get("SWARM_NO_NATIVE"):
-            _state["reason"] = "disabled by SWARM_NO_NATIVE"
-            return None
-        try:
-            lib = native.load_verified(native.build("step"))
-            if lib.swarm_step_abi() != _ABI:
-                raise RuntimeError("the cached library has another ABI version")
-            for suf in ("_f32", "_f64"):
-                for name in ("steps_forward", "steps_backward"):
-                    fn = getattr(lib, name + suf)
-                    fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-                    fn.restype = ctypes.c_int
-                fn = getattr(lib, "hazards" + suf)
-                fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, *[ctypes.c_void_p] * 8]
-                fn.restype = ctypes.c_int
-        except (OSError, RuntimeError, AttributeError) as e:
-            _state["reason"] = f"unavailable: {e}"
-            native.log.warning("swarm_env: the native step is unavailable (%s); using the torch step "
-                               "(same results, slower). Set SWARM_NO_NATIVE=1 to skip the build.", e)
-            return None
-        _state["lib"], _state["reason"] = lib, "in use"
-        return lib
+def _declare(lib: ctypes.CDLL) -> None:
+    for suf in ("_f32", "_f64"):
+        for name in ("steps_forward", "steps_backward"):
+            fn = getattr(lib, name + suf)
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+            fn.restype = ctypes.c_int
+        fn = getattr(lib, "hazards" + suf)
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, *[ctypes.c_void_p] * 8]
+        fn.restype = ctypes.c_int
 
 
-def _library() -> ctypes.CDLL:
-    lib = _load()
-    if lib is None:
-        raise RuntimeError(f"the native step is not available ({_state['reason']})")
-    return lib
-
-
-def available() -> bool:
-    """Whether the native step is built and loaded (builds it on the first call)."""
-    return _load() is not None
-
-
-def status() -> str:
-    """Why the native step is or is not in use ("in use", "disabled by ...", "unavailable: ...")."""
-    _load()
-    return _state["reason"]
-
-
-def _reset() -> None:
-    """Forget the loaded library (tests; the next call loads or builds it again)."""
-    with _lock:
-        _state.update(lib=None, tried=False, reason="not built yet")
+_STEP = native.NativeLibrary("step", "native step", "torch step", "swarm_step_abi", _ABI, _declare)
+_load, _library, available, status, _reset = _STEP.load, _STEP.get, _STEP.available, _STEP.status, _STEP.reset
 
 
 def use_native_step(enabled: bool) -> bool:
