@@ -26,6 +26,32 @@ def compile_enabled(monkeypatch):
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _native_libraries_built():
+    """Both native libraries built before the first test (in the foreground: 15-25 s on a machine
+    whose cache is empty, nothing otherwise). An environment builds a missing library in the
+    background and runs the torch step meanwhile; in the suite that would make results depend on
+    which tests ran first. The tests of the background build use their own cache folder."""
+    from swarm_env.sim.kernels import native
+
+    if native._compiler() is not None and not os.environ.get("SWARM_NO_NATIVE"):
+        for prefix in native.LIBRARIES:
+            with contextlib.suppress(RuntimeError):  # a broken compiler: the tests of the fallback say so
+                native.build(prefix)
+    yield
+
+
+@pytest.fixture(autouse=True)
+def _native_builds_in_foreground():
+    """Each test starts with the default build policy (environments turn background builds on for the
+    rest of their process)."""
+    from swarm_env.sim.kernels import native
+
+    old = native.build_in_background(False)
+    yield
+    native.build_in_background(old)
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():
     """Tests run many tiny tensors, where intra-op threading costs more than it gains (and on a
     loaded 2-core machine a parallel region can wait milliseconds for a descheduled thread)."""

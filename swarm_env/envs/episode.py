@@ -55,6 +55,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from ..sim import compilation
+from ..sim.kernels import native
 from ..sim.scenario import Scenario, load_scenario
 from ..sim.simulator import SimState, Simulator
 from .observations import ObservationSpec, defender_observations, global_state
@@ -404,6 +406,10 @@ class EngagementCore:
 
     def __init__(self, config: EnvConfig, batch_size: int = 1, seed: int | Sequence[int] | None = None) -> None:
         self.config = config
+        if compilation.background_builds_enabled():
+            # a native library missing from the cache is built in a background thread: the first step
+            # runs the torch step meanwhile (not 15-20 s of C compiler); SWARM_COMPILE_WAIT=1 waits
+            native.build_in_background(True)
         self.sim = Simulator(config.scenario, batch_size=batch_size, seed=seed, device=config.device, dtype=config.dtype)
         self.batch_size = batch_size
         self.mode = config.scenario.mode

@@ -405,6 +405,15 @@ def decision_compile_seconds() -> float:
     return _decisions["seconds"]
 
 
+def decision_counts() -> dict[str, int]:
+    """This process's compiled decisions: packages ``loaded`` from the cache, ``built`` in the foreground,
+    ``building`` in the background now, ``switched`` from eager to a background-built package, and
+    ``eager`` (configurations that run eagerly for good, their build having failed)."""
+    return {"loaded": _decisions["loaded"], "built": _decisions["built"], "switched": _decisions["switched"],
+            "building": sum(1 for b in _decisions["builds"].values() if b.owner == os.getpid()),
+            "eager": len(_decisions["eager"])}
+
+
 def reset_compiled_decisions() -> None:
     """Forget the compiled decision functions and any failure (the next compiled call compiles again)."""
     _decisions.update(fns={}, seconds=0.0, failed=None, loaded=0, built=0, aot_notice=False, builds={}, eager=set(),

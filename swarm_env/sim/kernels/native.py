@@ -39,6 +39,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
 from importlib import resources
@@ -49,7 +50,7 @@ import torch
 from ...files import TrustedFile, make_private_dir, open_trusted, sha256_file
 from ..model import ERFC_CAP
 
-__all__ = ["PairKernel", "available", "backward", "build", "cache_dir", "check_inputs", "constants", "forward", "library_name",
+__all__ = ["PairKernel", "available", "backward", "build", "build_in_background", "cache_dir", "check_inputs", "constants", "find_built", "forward", "library_name",
            "load_verified", "open_verified", "refused", "status"]
 
 log = logging.getLogger("swarm_env")
@@ -178,6 +179,24 @@ def _discard(path: Path) -> None:
             p.unlink()
 
 
+def find_built(prefix: str = "pairs") -> Path | None:
+    """The verified build of library ``prefix`` in one of the cache folders, or None (nothing is built)."""
+    if _compiler() is None:
+        return None
+    name = library_name(prefix)
+    for folder in _candidate_dirs():  # the folder build() would use: the first usable one
+        try:
+            make_private_dir(folder)
+        except PermissionError:
+            continue
+        found = open_verified(folder / name)
+        if found is None:
+            return None
+        found.close()
+        return folder / name
+    return None
+
+
 def build(prefix: str = "pairs") -> Path:
     """Compile library ``prefix`` (:data:`LIBRARIES`: the pair kernel, or the fused step of
     :mod:`.native_step`) into a private cache folder (a no-op when a verified build is there) and
@@ -299,17 +318,32 @@ class NativeLibrary:
         self._lock = threading.Lock()
         self.lib: ctypes.CDLL | None = None
         self.tried, self.reason = False, "not built yet"
+        self._builder: _BackgroundBuild | None = None
 
     def load(self) -> ctypes.CDLL | None:
         with self._lock:
             if self.tried:
                 return self.lib
-            self.tried = True
             if os.environ.get("SWARM_NO_NATIVE"):
-                self.reason = "disabled by SWARM_NO_NATIVE"
+                self.tried, self.reason = True, "disabled by SWARM_NO_NATIVE"
                 return None
+            built: Path | BaseException | None = None
+            if _POLICY["background"]:
+                b = self._builder
+                if b is None or b.owner != os.getpid():  # none yet (or a forked child's copy: its own)
+                    if find_built(self.prefix) is None:
+                        self._builder = _BackgroundBuild(self.prefix, self.what)
+                        self.reason = "being built in the background"
+                        return None
+                elif b.running():
+                    return None
+                else:
+                    built = b.result()
+            self.tried = True
             try:
-                lib = load_verified(build(self.prefix))
+                if isinstance(built, BaseException):
+                    raise built
+                lib = load_verified(built if built is not None else build(self.prefix))
                 if getattr(lib, self.abi_symbol)() != self.abi:
                     raise RuntimeError("the cached library has another ABI version")
                 self.declare(lib)
@@ -340,7 +374,65 @@ class NativeLibrary:
     def reset(self) -> None:
         """Forget the loaded library (tests; the next call loads or builds it again)."""
         with self._lock:
-            self.lib, self.tried, self.reason = None, False, "not built yet"
+            self.lib, self.tried, self.reason, self._builder = None, False, "not built yet", None
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for this process's background build of the library (if one is running); True when none
+        is left running after ``timeout`` seconds."""
+        b = self._builder
+        if b is not None and b.owner == os.getpid():
+            try:
+                b.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                return False
+        return True
+
+
+# how a library that is not in the cache yet is built at its first use: in the caller's thread (the
+# default: the caller waits, a few seconds for the pair kernel, 15-20 s for the fused step at -O3, which
+# runs 2.5-3x faster than at -O2), or in a background process while the callers run the torch code
+# (the environments' choice, so that their first step never waits: build_in_background)
+_POLICY = {"background": False}
+
+
+def build_in_background(enabled: bool = True) -> bool:
+    """Build native libraries that are not in the cache yet in a background process (True), the callers running the torch kernel and step meanwhile and switching to the native ones
+    at the first call after the build (the same results to float rounding), or in the caller's thread
+    at the first use (False, the default). The environments turn it on (unless ``SWARM_COMPILE_WAIT=1``),
+    so that their first step never waits for a C compiler; returns the previous setting."""
+    old, _POLICY["background"] = _POLICY["background"], bool(enabled)
+    return old
+
+
+class _BackgroundBuild:
+    """One library's build in a detached builder process (like the compiled decisions' packages): it
+    finishes and caches the library even when this process exits first, and leaves nothing behind
+    (the build writes under temporary names and renames, :func:`build`)."""
+
+    _CODE = "import sys; from swarm_env.sim.kernels.native import build; build(sys.argv[1])"
+
+    def __init__(self, prefix: str, what: str) -> None:
+        self.owner, self.prefix = os.getpid(), prefix
+        root = str(Path(__file__).resolve().parents[3])  # the folder holding this swarm_env
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])}
+        env.pop("SWARM_NO_NATIVE", None)
+        self.proc = subprocess.Popen([sys.executable, "-c", self._CODE, prefix], stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+                                     start_new_session=True)
+        log.info("swarm_env: building the %s in the background (process %d; once per machine; the torch code "
+                 "runs meanwhile)", what, self.proc.pid)
+
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def result(self) -> Path | BaseException:
+        """The built library's path, or the error that stopped the build (after it ended)."""
+        _, err = self.proc.communicate()
+        found = find_built(self.prefix) if self.proc.returncode == 0 else None
+        if found is not None:
+            return found
+        lines = [ln for ln in err.decode(errors="replace").splitlines() if ln.strip()]
+        return RuntimeError(lines[-1][:2000] if lines else f"the builder exited with status {self.proc.returncode}")
 
 
 def _declare_pairs(lib: ctypes.CDLL) -> None:

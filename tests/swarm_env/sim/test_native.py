@@ -239,3 +239,54 @@ def test_an_unusable_cache_folder_builds_under_the_temp_directory(tmp_path):
              SWARM_NATIVE_CACHE=str(blocker / "cache"))
     assert r.returncode == 0, r.stderr
     assert "swarm_env-native-" in r.stdout and r.stdout.strip().endswith("in use")
+
+
+def test_a_background_build_returns_at_once_and_switches_when_built(tmp_path):
+    """build_in_background(True) with an empty cache: the first use answers at once (the torch kernel
+    runs), a builder process builds the library, and the first use after it loads it; a second
+    process finds it built (no builder)."""
+    code = """
+        import time
+        from swarm_env.sim.kernels import native
+        native.build_in_background(True)
+        t0 = time.perf_counter(); first = native.available(); took = time.perf_counter() - t0
+        status = native.status()
+        assert native._PAIRS.wait(timeout=240)
+        print(first, took < 1.0, status, "|", native.available(), native.status(), native._PAIRS._builder is not None)
+    """
+    r = _run(code, SWARM_NATIVE_CACHE=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split("|")[0].split() == ["False", "True", "being", "built", "in", "the", "background"]
+    assert r.stdout.split("|")[1].split() == ["True", "in", "use", "True"]
+    assert len(list(tmp_path.glob("pairs-*.so"))) == 1 and [p for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    again = _run(code.replace("is not None", "is None"), SWARM_NATIVE_CACHE=str(tmp_path))
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.split() == ["True", "True", "in", "use", "|", "True", "in", "use", "True"]
+
+
+def test_a_failed_background_build_runs_the_torch_kernel_and_says_why(tmp_path):
+    code = """
+        from swarm_env.sim.kernels import native
+        native.build_in_background(True)
+        assert not native.available()
+        assert native._PAIRS.wait(timeout=120)
+        print(native.available(), "|", native.status())
+    """
+    r = _run(code, CC="false", SWARM_NATIVE_CACHE=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("False |") and "failed to build" in r.stdout
+    assert "native pair kernel is unavailable" in r.stderr
+    assert list(tmp_path.glob("*.so")) == []
+
+
+def test_an_environment_builds_missing_libraries_in_the_background(monkeypatch):
+    """The environments turn the background policy on (their first step never waits for a C
+    compiler), unless SWARM_COMPILE_WAIT=1 asks to wait."""
+    from swarm_env.envs.hvu_defense_v0 import parallel_env
+
+    monkeypatch.setenv("SWARM_COMPILE_WAIT", "1")
+    parallel_env(scenario="small_20v5")
+    assert native.build_in_background(False) is False
+    monkeypatch.delenv("SWARM_COMPILE_WAIT")
+    parallel_env(scenario="small_20v5")
+    assert native.build_in_background(False) is True
