@@ -43,14 +43,18 @@ def fake_builds(monkeypatch, tmp_path, compile_enabled):
 
 def test_warmup_builds_one_package_per_face_and_mode_and_says_so(fake_builds, capsys):
     assert main(["warmup", "--mode", "P0", "--mode", "P2", "--set", "t_final=2"]) == 0
-    out = capsys.readouterr().out.splitlines()
+    lines = capsys.readouterr().out.splitlines()
+    # the native libraries first (built by the suite's start: cached), then one line per package
+    assert [ln.split(":")[0] for ln in lines[:2]] == ["native pair kernel", "native step"]
+    assert all("cached already" in ln for ln in lines[:2]), lines
+    out = lines[2:]
     assert len(fake_builds) == 4 and len(set(fake_builds)) == 4  # (P0, P2) x (ParallelEnv/AEC, Gymnasium)
     assert len(out) == 4 and all("built in" in line for line in out), out
     assert "ParallelEnv and its AEC view" in out[0] and "Gymnasium" in out[1]
     # a second run (a later process: nothing kept in memory) finds them all
     compilation.reset_compiled_decisions()
     assert main(["warmup", "--mode", "P0", "--mode", "P2", "--set", "t_final=2"]) == 0
-    out = capsys.readouterr().out.splitlines()
+    out = capsys.readouterr().out.splitlines()[2:]
     assert len(fake_builds) == 4 and all("cached already" in line for line in out), out
 
 

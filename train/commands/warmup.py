@@ -72,8 +72,22 @@ def run(args: argparse.Namespace) -> int:
     if "compile" in env_options:
         raise ValueError("--env compile=...: warmup builds the compiled decision; leave compile out")
     where = compilation.compile_cache_dir() / "aot"
-    stderr_line(f"warmup: packages in {where}")
     failed = 0
+    from swarm_env.sim.kernels import native
+
+    for prefix, what in (("pairs", "native pair kernel"), ("step", "native step")):  # once per machine
+        cached = native.find_built(prefix) is not None
+        if not cached:
+            stderr_line(f"warmup: {what}: building (seconds) ...")
+        t0 = time.perf_counter()
+        try:
+            path = native.build(prefix)
+        except RuntimeError as exc:  # no compiler: the torch code runs (same results, slower)
+            failed += 1
+            print(f"{what}: FAILED: {exc}; the torch code runs instead", flush=True)
+            continue
+        print(f"{what}: {'cached already' if cached else f'built in {time.perf_counter() - t0:.0f} s'}: {path}", flush=True)
+    stderr_line(f"warmup: packages in {where}")
     for scenario, mode, face in _configurations(args):
         sc, _ = load_scenario_set(scenario, args.overrides, **({"mode": mode} if mode else {}))
         kwargs = {**env_options, "scenario": sc, "compile": True}

@@ -8,8 +8,9 @@ force, both damage kernels and their log-factors in one loop that the compiler v
 x86-64), and the backward recomputes what it needs in a second such loop instead of saving pair
 arrays. Engagements are split over torch's OpenMP threads.
 
-It is plain C (no Python or torch headers), compiled here with the system C compiler in about a
-second and cached in ``$SWARM_NATIVE_CACHE`` or ``$XDG_CACHE_HOME/swarm_env/native``
+It is plain C (no Python or torch headers), compiled here with the system C compiler (about 3 s;
+the fused step of :mod:`.native_step`, 15-20 s: callers wait for it, unless
+:func:`build_in_background` is on, as in a process with an environment) and cached in ``$SWARM_NATIVE_CACHE`` or ``$XDG_CACHE_HOME/swarm_env/native``
 (``~/.cache/...``), keyed by the source, the compiler, its flags and the CPU's feature flags (the
 build uses ``-march=native``; a home shared between different machines gets one build per CPU
 type). The file is written under a temporary name and renamed, so concurrent first uses are safe.
