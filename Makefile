@@ -73,6 +73,9 @@ client-venvs:
 	@test -x .venv-benchmarl/bin/python || $(PYTHON) -m venv .venv-benchmarl
 	.venv-benchmarl/bin/python -m pip install --quiet torch==2.13.0
 	.venv-benchmarl/bin/python -m pip install --quiet torch==2.13.0 torchvision==0.28.0 benchmarl==1.5.2 .
+	@test -x .venv-skrl/bin/python || $(PYTHON) -m venv .venv-skrl
+	.venv-skrl/bin/python -m pip install --quiet torch==2.13.0
+	.venv-skrl/bin/python -m pip install --quiet torch==2.13.0 . 'skrl==2.1.*'
 
 lint: $(STAMP)
 	$(BIN)/python -m ruff check .

@@ -11,7 +11,7 @@ construction, ``reset`` and the first ``step`` of the default environment (which
 its compiled decision is built in the background), then steps it continuously (random actions,
 ``--seed``) for ``--seconds`` and reports its decisions/s per window and when it switched to the
 compiled decision. The last part is a same-process A/B: the switched default environment against a
-``compile=False`` one, interleaved in ``--rounds`` rounds of ``--round-steps`` steps each, so the ratio
+``compile=False`` one and (once it has switched) a ``compile=True`` one, interleaved in ``--rounds`` rounds of ``--round-steps`` steps each, so the ratio
 holds on a loaded machine. Agent-steps/s = env-steps/s x the number of learning defenders.
 
 The numbers quoted in docs/benchmarks.md come from this script, with the load beside them.
@@ -105,9 +105,12 @@ out["windows_steps_per_s"] = windows
 out["switched_after_s"] = switched_at
 out["counts"] = compilation.decision_counts()
 eager = Stepper(make(False))
-rates = {"default": [], "eager": []}
+arms = [("default", s), ("eager", eager)]
+if out["switched_after_s"] is not None:  # a compile=True env now loads the package the default one switched to
+    arms.append(("compiled", Stepper(make(True))))
+rates = {name: [] for name, _ in arms}
 for _ in range(args["rounds"]):
-    for name, st in (("default", s), ("eager", eager)):
+    for name, st in arms:
         t = time.perf_counter()
         for _ in range(args["round_steps"]):
             st.step()
@@ -159,7 +162,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{face:8s} import {r['import_s']:.2f} s, construct {r['construct_s']:.2f} s, reset {r['reset_s']:.2f} s, "
               f"first step {r['first_step_s']:.3f} s; switched to compiled after {sw}; "
               f"then {r['agent_steps_per_s']['default']:,.0f} agent-steps/s vs eager "
-              f"{r['agent_steps_per_s']['eager']:,.0f} ({r['ab_ratio_default_over_eager']:.2f}x); "
+              f"{r['agent_steps_per_s']['eager']:,.0f} ({r['ab_ratio_default_over_eager']:.2f}x)"
+              + (f" and compiled {r['agent_steps_per_s']['compiled']:,.0f}" if "compiled" in r["agent_steps_per_s"] else "")
+              + "; "
               f"windows {r['windows_steps_per_s']}; load {r['load_start']:.1f}-{r['load_end']:.1f}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
