@@ -5,9 +5,9 @@ the test suite::
 
     OMP_NUM_THREADS=1 .venv-skrl/bin/python benchmarks/clients/skrl_ippo.py --timesteps 2000
 
-skrl's ``PettingZooWrapper`` converts the reward, termination and truncation of every agent in
-``possible_agents`` at every step, so an agent that left ``agents`` (a destroyed defender) makes it
-fail with ``KeyError: 'defender_0'``. With ``parallel_env(..., keep_dead=True)`` every defender stays
+skrl's IPPO acts and records a transition for every agent in ``possible_agents`` at every step
+(``observations[uid]``, ``rewards[uid]``), so an agent that left ``agents`` (a destroyed defender)
+makes it fail with ``KeyError: 'defender_1'``. With ``parallel_env(..., keep_dead=True)`` every defender stays
 in ``agents`` to the episode's end (death masking: zeros observed, reward 0, actions dropped) and
 skrl's IPPO trains through the deaths. The script:
 
