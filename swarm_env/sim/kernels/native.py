@@ -410,7 +410,10 @@ class _BackgroundBuild:
     finishes and caches the library even when this process exits first, and leaves nothing behind
     (the build writes under temporary names and renames, :func:`build`)."""
 
-    _CODE = "import sys; from swarm_env.sim.kernels.native import build; build(sys.argv[1])"
+    # niced (the stepping process first), less than the compiled decisions' builder (10): this build is
+    # seconds, and the native step speeds up every decision until that package is there
+    _CODE = ("import contextlib, os, sys\nwith contextlib.suppress(OSError, AttributeError): os.nice(5)\n"
+             "from swarm_env.sim.kernels.native import build; build(sys.argv[1])")
 
     def __init__(self, prefix: str, what: str) -> None:
         self.owner, self.prefix = os.getpid(), prefix
