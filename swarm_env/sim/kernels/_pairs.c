@@ -2,7 +2,7 @@
  *
  * Built at first use by swarm_env/native.py with the system C compiler into the user's cache and
  * loaded with ctypes; without a compiler the torch kernel of swarm_env/physics.py runs instead.
- * Plain C99 and pthreads, no Python or torch headers (so it builds in about a second). The
+ * Plain C99 and pthreads, no Python or torch headers (it builds in a few seconds). The
  * kernel body is _pairs_impl.h, included once per type.
  *
  * float32 transcendentals are written out so the compiler can vectorise the pair loops:
@@ -35,8 +35,7 @@ static inline float exp_neg_f32(float y) {
 /* erfc(z) = exp(-z^2) t Q(t), t = 1 / (1 + z/2), z in [0, 8]: Q a degree-8 polynomial fitted to
  * erfcx(z) / t (relative error 3.9e-8 in exact arithmetic; 2.2e-6 at most in float32 over [0, 8],
  * the rounding of z^2 in exp(-z^2) at large z); the exp(-z^2) is returned too, for Phi' */
-static inline float erfc_exp_f32(float z, float *e) {
-    const float t = 1.0f / (1.0f + 0.5f * z);
+static inline float erfcx_q_f32(float t) {  /* Q(t): erfcx(z) = t Q(t) */
     float q = -5.7839361027e-02f;
     q = q * t + 2.7850623816e-01f;
     q = q * t + -4.7446583808e-01f;
@@ -46,6 +45,12 @@ static inline float erfc_exp_f32(float z, float *e) {
     q = q * t + 2.4426696591e-01f;
     q = q * t + 2.8221045549e-01f;
     q = q * t + 2.8209616846e-01f;
+    return q;
+}
+
+static inline float erfc_exp_f32(float z, float *e) {
+    const float t = 1.0f / (1.0f + 0.5f * z);
+    const float q = erfcx_q_f32(t);
     *e = exp_neg_f32(-z * z);
     return *e * t * q;
 }
@@ -61,6 +66,64 @@ static inline double erfc_exp_f64(double z, double *e) {
 }
 
 int swarm_pairs_abi(void) { return 1; }
+
+/* Run fn on the n jobs of the array jobs (each size bytes; n <= 64): one job in this thread (small
+ * batches, the environments' steps: no thread machinery at all); else on torch's own OpenMP pool
+ * (the one libgomp.so.1 of the process, where the build links it: no second set of threads competing
+ * with torch's, which spin for a while after each of torch's parallel regions), or on POSIX threads
+ * (a thread that cannot be started has its job run here). Returns the last nonzero status of a job
+ * (0: every job succeeded). Shared by the pair kernel and the fused step. */
+typedef int (*job_fn)(void *);
+typedef struct {
+    job_fn fn;
+    void *arg;
+    int status;
+} Task;
+
+#ifndef _OPENMP
+static void *task_thread(void *p) {
+    Task *k = (Task *)p;
+    k->status = k->fn(k->arg);
+    return NULL;
+}
+#endif
+
+/* the threads for a batch: at least 1, at most one per engagement and 64 */
+static int thread_count(int nthreads, int64_t batch) {
+    if (nthreads < 1) nthreads = 1;
+    if (nthreads > batch) nthreads = (int)(batch > 0 ? batch : 1);
+    return nthreads > 64 ? 64 : nthreads;
+}
+
+static int run_parallel(void *jobs, size_t size, int n, job_fn fn) {
+    if (n <= 1) return fn(jobs);
+    int status = 0;
+#ifdef _OPENMP
+    int st[64] = {0};
+#pragma omp parallel for num_threads(n) schedule(static)
+    for (int t = 0; t < n; t++) st[t] = fn((char *)jobs + (size_t)t * size);
+    for (int t = 0; t < n; t++)
+        if (st[t]) status = st[t];
+#else
+    pthread_t tid[64];
+    Task task[64];
+    int started[64] = {0};
+    for (int t = 0; t < n; t++) {
+        task[t].fn = fn;
+        task[t].arg = (char *)jobs + (size_t)t * size;
+        task[t].status = 0;
+    }
+    for (int t = 1; t < n; t++) started[t] = pthread_create(&tid[t], NULL, task_thread, &task[t]) == 0;
+    for (int t = 1; t < n; t++)
+        if (!started[t]) task_thread(&task[t]);
+    task_thread(&task[0]);
+    for (int t = 1; t < n; t++)
+        if (started[t]) pthread_join(tid[t], NULL);
+    for (int t = 0; t < n; t++)
+        if (task[t].status) status = task[t].status;
+#endif
+    return status;
+}
 
 #define REAL float
 #define UINT uint32_t

@@ -443,17 +443,13 @@ static void FN(run_job)(FN(Job) *jb) {
     free(buf);
 }
 
-#ifndef _OPENMP
-static void *FN(run_thread)(void *arg) {
+static int FN(job_entry)(void *arg) {
     FN(run_job)((FN(Job) *)arg);
-    return NULL;
+    return ((FN(Job) *)arg)->status;
 }
-#endif
 
 static int FN(run)(FN(Job) *proto, int64_t batch, int nthreads) {
-    if (nthreads < 1) nthreads = 1;
-    if (nthreads > batch) nthreads = (int)(batch > 0 ? batch : 1);
-    if (nthreads > 64) nthreads = 64;
+    nthreads = thread_count(nthreads, batch);
     FN(Job) jobs[64];
     for (int t = 0; t < nthreads; t++) {
         jobs[t] = *proto;
@@ -461,29 +457,7 @@ static int FN(run)(FN(Job) *proto, int64_t batch, int nthreads) {
         jobs[t].b1 = batch * (t + 1) / nthreads;
         jobs[t].status = 0;
     }
-    if (nthreads == 1) {
-        FN(run_job)(&jobs[0]); /* small batches (the environments' steps): no thread machinery at all */
-        return jobs[0].status;
-    }
-#ifdef _OPENMP
-    /* torch's own OpenMP pool (the one libgomp.so.1 of the process): no second set of threads
-     * competing with torch's, which spin for a while after each of torch's parallel regions */
-#pragma omp parallel for num_threads(nthreads) schedule(static)
-    for (int t = 0; t < nthreads; t++) FN(run_job)(&jobs[t]);
-#else
-    pthread_t tid[64];
-    int started[64] = {0};
-    for (int t = 1; t < nthreads; t++) started[t] = pthread_create(&tid[t], NULL, FN(run_thread), &jobs[t]) == 0;
-    for (int t = 1; t < nthreads; t++)
-        if (!started[t]) FN(run_job)(&jobs[t]); /* no thread to be had: do its share here */
-    FN(run_job)(&jobs[0]);
-    for (int t = 1; t < nthreads; t++)
-        if (started[t]) pthread_join(tid[t], NULL);
-#endif
-    int status = 0;
-    for (int t = 0; t < nthreads; t++)
-        if (jobs[t].status) status = jobs[t].status;
-    return status;
+    return run_parallel(jobs, sizeof jobs[0], nthreads, FN(job_entry));
 }
 
 int FN(pairs_forward)(const double *prm, int64_t batch, int64_t n, int64_t m, const REAL *x, const REAL *s,

@@ -70,15 +70,7 @@ static inline float log_f32(float x) {
  * series to u^7 (error below 2e-17). */
 static inline float erfcx_f32(float z) {
     const float t = 1.0f / (1.0f + 0.5f * z);
-    float q = -5.7839361027e-02f;
-    q = q * t + 2.7850623816e-01f;
-    q = q * t + -4.7446583808e-01f;
-    q = q * t + 2.6327196120e-01f;
-    q = q * t + -1.6247087758e-02f;
-    q = q * t + 1.9820045893e-01f;
-    q = q * t + 2.4426696591e-01f;
-    q = q * t + 2.8221045549e-01f;
-    q = q * t + 2.8209616846e-01f;
+    const float q = erfcx_q_f32(t);
     const float zb = z > 8.0f ? z : 8.0f;
     const float u = 1.0f / (zb * zb);
     const float a = (0.56418958354775628f / zb) *

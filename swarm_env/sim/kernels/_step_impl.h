@@ -741,46 +741,25 @@ static void SFN(bwd_job)(SFN(SJob) *jb) {
 #undef GP
 #undef GOPT
 
-#ifndef _OPENMP
-static void *SFN(fwd_thread)(void *arg) { SFN(fwd_job)((SFN(SJob) *)arg); return NULL; }
-static void *SFN(bwd_thread)(void *arg) { SFN(bwd_job)((SFN(SJob) *)arg); return NULL; }
-#endif
+static int SFN(fwd_entry)(void *arg) {
+    SFN(fwd_job)((SFN(SJob) *)arg);
+    return ((SFN(SJob) *)arg)->status;
+}
+
+static int SFN(bwd_entry)(void *arg) {
+    SFN(bwd_job)((SFN(SJob) *)arg);
+    return ((SFN(SJob) *)arg)->status;
+}
 
 static int SFN(srun)(const SFN(SPrm) *q, const int64_t *d, void *const *p, int backward) {
     const int64_t batch = d[D_B];
-    int nthreads = (int)d[D_THREADS];
-    if (nthreads < 1) nthreads = 1;
-    if (nthreads > batch) nthreads = (int)(batch > 0 ? batch : 1);
-    if (nthreads > 64) nthreads = 64;
+    const int nthreads = thread_count((int)d[D_THREADS], batch);
     SFN(SJob) jobs[64];
     for (int t = 0; t < nthreads; t++) {
         SFN(SJob) jb = {q, d, p, batch * t / nthreads, batch * (t + 1) / nthreads, 0};
         jobs[t] = jb;
     }
-    if (nthreads == 1) {
-        if (backward) SFN(bwd_job)(&jobs[0]); else SFN(fwd_job)(&jobs[0]);
-        return jobs[0].status;
-    }
-#ifdef _OPENMP
-#pragma omp parallel for num_threads(nthreads) schedule(static)
-    for (int t = 0; t < nthreads; t++) {
-        if (backward) SFN(bwd_job)(&jobs[t]); else SFN(fwd_job)(&jobs[t]);
-    }
-#else
-    pthread_t tid[64];
-    int started[64] = {0};
-    for (int t = 1; t < nthreads; t++)
-        started[t] = pthread_create(&tid[t], NULL, backward ? SFN(bwd_thread) : SFN(fwd_thread), &jobs[t]) == 0;
-    for (int t = 1; t < nthreads; t++)
-        if (!started[t]) { if (backward) SFN(bwd_job)(&jobs[t]); else SFN(fwd_job)(&jobs[t]); }
-    if (backward) SFN(bwd_job)(&jobs[0]); else SFN(fwd_job)(&jobs[0]);
-    for (int t = 1; t < nthreads; t++)
-        if (started[t]) pthread_join(tid[t], NULL);
-#endif
-    int status = 0;
-    for (int t = 0; t < nthreads; t++)
-        if (jobs[t].status) status = jobs[t].status;
-    return status;
+    return run_parallel(jobs, sizeof jobs[0], nthreads, backward ? SFN(bwd_entry) : SFN(fwd_entry));
 }
 
 int SFN(steps_forward)(const double *prm, const int64_t *dims, void *const *ptrs) {
