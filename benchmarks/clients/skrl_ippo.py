@@ -25,6 +25,8 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
+import tempfile
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -38,6 +40,8 @@ from skrl.multi_agents.torch.ippo import IPPO, IPPO_CFG
 from skrl.trainers.torch import SequentialTrainer
 
 import swarm_env
+
+_TMP = tempfile.mkdtemp(prefix="skrl-ippo-")
 
 # small_20v5 in P0 with a close, lethal fight (the settings of tests/integrations and agilerl_ippo.py):
 # defenders are destroyed within a few decisions
@@ -96,6 +100,8 @@ def train_run(timesteps: int, keep_dead: bool) -> dict:
                      "value": Value(env.observation_space(a), env.action_space(a), device)}
         memories[a] = RandomMemory(memory_size=64, num_envs=env.num_envs, device=device)
     cfg = IPPO_CFG(rollouts=64, learning_epochs=2, mini_batches=2, learning_rate=3e-4)
+    # no TensorBoard files or checkpoints (skrl writes them under ./runs by default)
+    cfg.experiment.directory, cfg.experiment.write_interval, cfg.experiment.checkpoint_interval = _TMP, 0, 0
     # skrl 2.1.1's expand() takes an empty dict default (the *_kwargs fields) for a per-agent dict with
     # missing keys and raises "Specified keys (set()) do not match possible agents": give each agent one
     for field in dataclasses.fields(cfg):
@@ -135,6 +141,7 @@ def main() -> None:
     if args.deaths in ("keep", "both"):
         out.append(train_run(args.timesteps, keep_dead=True))
     print(json.dumps(out))
+    shutil.rmtree(_TMP, ignore_errors=True)
 
 
 if __name__ == "__main__":
