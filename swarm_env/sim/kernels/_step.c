@@ -4,7 +4,8 @@
  * Built at first use by swarm_env/sim/kernels/native_step.py exactly as the pair kernel (native.py:
  * the same compiler, flags, cache and fallback rules) and loaded with ctypes; without it the torch
  * step of swarm_env/sim/physics.py runs. It includes the pair kernel (_pairs.c) for its pairwise
- * evaluation, so the forces and log-factors are the pair kernel's to the last bit, and adds the
+ * evaluation (the same code; built without -ffinite-math-only, see native._DROP_FLAGS, so the same
+ * results to float rounding), and adds the
  * mode rules, the integrator, the P0 removals and the log-space hazards (_step_impl.h, once per
  * type). Plain C99, no Python or torch headers. */
 #include "_pairs.c"
@@ -34,12 +35,17 @@ enum { B_TAPE, B_H, B_CTRL, G_X, G_V, G_QA, G_S, G_W, G_QD, G_Q0, G_LQ0, G_F, G_
        R_CTRL, R_WSEQ, BP_COUNT };
 
 
-/* log(x) for normal x > 0 (Cephes' logf: the mantissa in [sqrt(1/2), sqrt 2), a degree-9 polynomial,
- * about 1 ulp), written with bit operations so that the hazard loops vectorise */
+/* log(x) for x > 0 (Cephes' logf: the mantissa in [sqrt(1/2), sqrt 2), a degree-9 polynomial, about
+ * 1 ulp), written with bit operations so that the hazard loops vectorise. A subnormal x (a survival
+ * weight that has underflowed, e.g. a destroyed defender's in P2) is scaled by 2^23 first: read as a
+ * normal number its log would be up to 16 too large, and the adjoint of log w (gl / w, with gl taken
+ * from the too-large log) overflowed to inf and made a whole float32 gradient NaN. */
 static inline float log_f32(float x) {
+    const int sub = x < 1.17549435e-38f; /* FLT_MIN */
+    x = sub ? x * 8388608.0f : x;
     int32_t bits;
     memcpy(&bits, &x, sizeof bits);
-    int32_t e = ((bits >> 23) & 0xff) - 126;
+    int32_t e = ((bits >> 23) & 0xff) - 126 - (sub ? 23 : 0);
     bits = (bits & 0x007fffff) | 0x3f000000; /* mantissa in [0.5, 1) */
     float f;
     memcpy(&f, &bits, sizeof f);

@@ -67,6 +67,19 @@ _COMPILE_FLAGS = ["-O3", "-std=c99", "-fPIC", "-pthread", "-fno-math-errno", "-f
 # each engagement's inputs for NaN and infinity itself (on the bit patterns) and returns NaN for it.
 # The compile and link steps are separate and the link has none of these flags: linking with
 # -ffast-math can add crtfastmath.o, which turns on flush-to-zero for the whole process.
+# The fused step keeps IEEE semantics for inf and NaN (no -ffinite-math-only): its log-space hazards
+# clamp values that can be -inf or NaN in float32 (an attacker's pair value with every defender
+# destroyed in P2) with selects such as `v > LOG_ZERO ? v : LOG_ZERO`; under -ffinite-math-only the
+# compiler may turn those into max instructions that pass a NaN through, and a whole float32 gradient
+# came out NaN (paper_100v25, sigma_a 2.45, all 25 defenders lost; tests/swarm_env/sim/test_native_step.py).
+# It costs the step about 5 % (paper_100v25 objective gradient, order 15).
+_DROP_FLAGS = {"step": ("-ffinite-math-only",)}
+
+
+def _compile_flags(prefix: str) -> list[str]:
+    return [f for f in _COMPILE_FLAGS if f not in _DROP_FLAGS.get(prefix, ())]
+
+
 _LINK_FLAGS = ["-shared", "-pthread"]
 _ARCH_FLAGS = ["-march=native", "-mrecip"]
 # below this many pair evaluations per thread (B N (N + M)) the thread start costs more than it saves
@@ -129,7 +142,7 @@ def library_name(prefix: str = "pairs") -> str:
     _, version = _run([cc, "--version"]) if cc else (False, "")
     key = hashlib.sha256()
     for part in (*_sources(prefix).values(), (cc or "").encode(), version.encode(),
-                 repr((_COMPILE_FLAGS, _LINK_FLAGS, _variants())).encode(), _cpu_signature().encode(), str(_ABI).encode(),
+                 repr((_compile_flags(prefix), _LINK_FLAGS, _variants())).encode(), _cpu_signature().encode(), str(_ABI).encode(),
                  platform.platform().encode()):
         key.update(part)
         key.update(b"\0")
@@ -258,7 +271,7 @@ def _compile(cc: str, lib: Path, prefix: str = "pairs") -> None:
         msg = ""
         for arch, omp in _variants():  # the fastest build this compiler makes
             # relative names in a fixed layout: the same inputs give the same bytes (concurrent builds agree)
-            ok, msg = _run([cc, *_COMPILE_FLAGS, *arch, *omp, "-c", next(iter(sources)), "-o", f"{prefix}.o"], cwd=tmp)
+            ok, msg = _run([cc, *_compile_flags(prefix), *arch, *omp, "-c", next(iter(sources)), "-o", f"{prefix}.o"], cwd=tmp)
             if ok:
                 ok, msg = _run([cc, *_LINK_FLAGS, *omp, f"{prefix}.o", "-o", f"{prefix}.so", "-lm"], cwd=tmp)
             if ok:
