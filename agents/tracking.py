@@ -57,12 +57,14 @@ class PlanTracker:
         self._cp: torch.Tensor | None = None  # (B, M, n + 1, 3)
         self._t0 = 0.0
         self._span = 1.0
+        self._grid: tuple[torch.Tensor, torch.Tensor] | None = None  # basis rows of the plan at every step
 
     def reset(self, sim: Simulator) -> None:
         self._dt, self._t_final = sim.dt, sim.scenario.t_final
         self._u_max = sim.scenario.defender_max_accel
         self._dtype, self._device = sim.dtype, sim.device
-        self._cp = None
+        self._n_steps = sim.n_steps
+        self._cp, self._grid = None, None
         if self.plan is None:
             return
         tr = self.plan
@@ -87,7 +89,7 @@ class PlanTracker:
             raise ValueError(f"control_points: expected (B, M, n + 1, 3), got {tuple(cp.shape)}")
         if not t_start < self._t_final:
             raise ValueError(f"t_start = {t_start} must lie before t_final = {self._t_final}")
-        self._cp = cp
+        self._cp, self._grid = cp, None
         self._t0, self._span = float(t_start), self._t_final - float(t_start)
 
     @property
@@ -99,6 +101,22 @@ class PlanTracker:
     @property
     def t_start(self) -> float:
         return self._t0
+
+    def _step_rows(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The position basis row at step k and the velocity rows at steps k and k + 1.
+
+        Built once per plan for every step of the engagement (one vectorised basis evaluation
+        instead of three per step: the basis recursion is ~n^2 / 2 small array operations); a
+        row is the same whichever step it is read at.
+        """
+        if self._grid is None:
+            t = np.arange(self._n_steps + 2) * self._dt  # the times k dt of __call__
+            self._grid = (self._rows(t, 0), self._rows(t, 1))
+        pos, vel = self._grid
+        if k + 1 >= pos.shape[0]:  # past the engagement's last step (a longer rollout): evaluate directly
+            t = np.array([k * self._dt, (k + 1) * self._dt])
+            return self._rows(t[:1], 0)[0], self._rows(t, 1)
+        return pos[k], vel[k : k + 2]
 
     def _rows(self, t: np.ndarray, k: int) -> torch.Tensor:
         n = self._cp.shape[2] - 1
@@ -117,9 +135,7 @@ class PlanTracker:
         steps = state.step
         if bool((steps != steps[0]).any()):
             raise ValueError("PlanTracker: every engagement must be at the same step (one evaluation batch)")
-        k = int(steps[0])
-        t = np.array([k * self._dt, (k + 1) * self._dt])
-        pos_b, vel_b = self._rows(t[:1], 0)[0], self._rows(t, 1)  # (n+1,), (2, n+1)
+        pos_b, vel_b = self._step_rows(int(steps[0]))  # (n+1,), (2, n+1)
         s_star = _combine(pos_b, cp)
         w_now, w_next = _combine(vel_b[0], cp), _combine(vel_b[1], cp)
         a_ff = (w_next - w_now) / self._dt

@@ -182,3 +182,21 @@ def test_mpc_in_chunks_plans_exactly_as_in_one_batch() -> None:
         _run(sc, ctrl, batch=6, seed=3)
         cps.append(ctrl.tracker.control_points)
     assert torch.allclose(cps[0], cps[1], atol=1e-9)
+
+
+def test_tracker_step_rows_equal_the_basis_at_each_step_time() -> None:
+    """The per-plan table of basis rows (built once per set_plans) is the basis at t = k dt, and a
+    step past the table still evaluates (a rollout longer than the scenario's)."""
+    sc = load_scenario("small_20v5", mode="P2", **SHORT)
+    tr = PlanTracker(_plan(sc), check_start=False)
+    sim = Simulator(sc, 2, seed=0, dtype=torch.float64)
+    tr.reset(sim)
+    tr.set_plans(tr.control_points.clone(), 1.3)  # a re-planned rest from t = 1.3
+    for k in (0, 26, 27, 100, sim.n_steps, sim.n_steps + 5):
+        pos, vel = tr._step_rows(k)
+        t = np.array([k * sim.dt, (k + 1) * sim.dt])
+        np.testing.assert_allclose(pos.numpy(), tr._rows(t[:1], 0)[0].numpy(), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(vel.numpy(), tr._rows(t, 1).numpy(), rtol=0, atol=1e-14)
+    assert tr._grid is not None and tr._grid[0].shape[0] == sim.n_steps + 2
+    tr.set_plans(tr.control_points.clone(), 2.0)
+    assert tr._grid is None  # a new plan: a new table
