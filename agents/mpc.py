@@ -12,7 +12,8 @@ rest of the plan of every engagement from that engagement's measured state:
   for all t, and it is warm-started from the previous plan shifted in time (de Casteljau
   subdivision, :func:`agents.bernstein.subdivide`);
 * ``iters`` projected-Adam iterations of the one optimiser (:func:`agents.optimizer.adam_iterations`)
-  on the batch: every engagement of the evaluation batch re-plans in one batched optimisation,
+  on the batch: every engagement of the evaluation batch re-plans in one batched optimisation
+  (``iters`` gradient rollouts and one forward: the warm start is scored by the first of them),
   each on its own state (:meth:`agents.optimizer.TrajectoryObjective.from_state`); the best
   iterate per engagement is kept, the warm start included, so a re-plan never makes the plan
   worse in the model.
@@ -157,8 +158,13 @@ class RecedingHorizonController:
                 chunk = reps[lo : lo + self.max_batch]
                 obj = self._objective(state.index(torch.as_tensor(chunk)), self.window)
                 x0 = obj.projection(warm[chunk][..., 2:, :])
-                j0, _, info0 = obj.evaluate(x0)
-                st = adam_iterations(obj, AdamState.start(x0, j0, info0), self.iters, self.lr, self.lr_final)
+                # the warm start's J comes from the loop's first evaluation (its gradient rollout, or
+                # the final one when iters = 0), offered before any step: no rollout of its own
+                seen: list[np.ndarray] = []
+                start = AdamState.start(x0, np.full(len(chunk), np.inf), [{}] * len(chunk))
+                st = adam_iterations(obj, start, self.iters, self.lr, self.lr_final,
+                                     inspect=lambda it, x, losses, infos, seen=seen: seen.append(losses))
+                j0 = seen[0]
                 parts.append(obj.control_points(st.best_x))  # (G_chunk, M, n + 1, 3)
                 before.append(j0)
                 after.append(st.best_loss)

@@ -200,3 +200,28 @@ def test_tracker_step_rows_equal_the_basis_at_each_step_time() -> None:
     assert tr._grid is not None and tr._grid[0].shape[0] == sim.n_steps + 2
     tr.set_plans(tr.control_points.clone(), 2.0)
     assert tr._grid is None  # a new plan: a new table
+
+
+@pytest.mark.parametrize("iters", [0, 1, 2])
+def test_replan_scores_the_warm_start_without_a_rollout_of_its_own(iters: int) -> None:
+    """A re-plan of ``iters`` iterations costs iters gradient rollouts + one forward; its
+    objective_before is the warm start's J (as a separate evaluation gives it)."""
+    sc = load_scenario("small_20v5", mode="P0", **SHORT)
+    ctrl = RecedingHorizonController(_plan(sc), replan_every=3.0, iters=iters, lr=0.2)
+    sim = Simulator(sc, 3, seed=0, dtype=torch.float64)
+    att, dfd = initial_layout(sc, 0, dtype=torch.float64)
+    sim.reset(attacker_pos=att, defender_pos=dfd)
+    ctrl.reset(sim)
+    for _ in range(round(3.0 / sc.dt)):
+        sim.step(ctrl(sim.state))
+    st = sim.state
+    warm = ctrl.tracker.control_points.detach().double().numpy()
+    ctrl(st)  # the re-plan at t = 3
+    info = ctrl.stats[0]
+    assert info["rollouts"] == iters + 1
+    from agents.bernstein import subdivide
+
+    obj = ctrl._objective(st.index(torch.as_tensor([0])), ctrl.window)
+    x0 = obj.projection(subdivide(warm[:1], 3.0 / sc.t_final, axis=-2)[..., 2:, :])
+    assert info["planned"] == 1 and abs(obj.evaluate(x0)[0][0] - info["objective_before"]) < 1e-9
+    assert info["objective_after"] <= info["objective_before"] + 1e-12
