@@ -23,17 +23,13 @@ student's own mistakes part of its training set:
    averaged over the decision, ``mean_k (u_teacher,k - u_base,k) / u_max`` (the correction that,
    held over the decision as the student holds it, matches the teacher's mean acceleration);
 4. the student is fitted to all samples so far (mean squared error of its tanh output, ``epochs``
-   passes, Adam at ``lr``, minibatches in a seeded order). Equal samples are kept once with their
-   count as a weight (:func:`merge_samples`): every P0 realisation of a layout is in the same
-   state until its first loss, and every round starts from the same state, so ~2/3 of the
-   decisions of ``dagger_mpc_small`` repeat one another; a minibatch's loss is the count-weighted
-   mean, so the full-data loss is the one over every decision and a pass costs a third.
+   passes, Adam at ``lr``, minibatches in a seeded order).
 
 A round is the unit of ``eval.freq`` / ``checkpoint.freq``. Checkpoints (``ckpt_*_state.pt``) hold
 the policy and the aggregated samples as tensors (read with ``weights_only=True``), so ``--resume``
 after a kill continues with the same data and a resumed run equals an uninterrupted one. The run
 folder is :mod:`train.trainers.apg`'s (same files, same loop: :func:`train.trainers.apg.train_feedback`) and is a
-controller spec. TensorBoard: ``dagger/samples`` (decisions), ``dagger/distinct_samples``, ``dagger/fit_mse``, ``dagger/label_var``,
+controller spec. TensorBoard: ``dagger/samples``, ``dagger/fit_mse``, ``dagger/label_var``,
 ``dagger/acting_survival`` (P0 survival of whoever acted), ``dagger/teacher_s``.
 """
 
@@ -52,7 +48,7 @@ from swarm_env.sim.rng import training_layout_seeds
 from ..config import TrainConfig
 from .feedback_loop import FeedbackTrainer, layout_cycle, train_feedback
 
-__all__ = ["DaggerRecorder", "collection_seed", "merge_samples", "train_dagger"]
+__all__ = ["DaggerRecorder", "collection_seed", "train_dagger"]
 
 STATE_FORMAT = "swarm-engage dagger training state v1"
 _COLLECTION_SEED_BASE = 3_000_000
@@ -62,19 +58,6 @@ def collection_seed(seed: int, round_: int) -> int:
     """The simulator seed of round ``round_``'s engagements (P0 draws): far from the evaluation seeds
     (``eval.seed``, 12345 by default, and the 0, 1, ... of ``swarm evaluate`` / ``compare``)."""
     return _COLLECTION_SEED_BASE + 1_000 * int(seed) + int(round_)
-
-
-def merge_samples(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Equal (observation, label) rows merged into one whose weight is the sum of theirs.
-
-    Rows come out in a fixed order (sorted), a pure function of the multiset of rows: the
-    seeded minibatch order of :meth:`_Dagger.fit` stays reproducible (and resumable).
-    """
-    if not len(x):
-        return x, y, w
-    rows, inv = torch.unique(torch.cat([x, y], 1), dim=0, return_inverse=True)
-    weight = torch.zeros(len(rows), dtype=w.dtype).index_add_(0, inv, w)
-    return rows[:, : x.shape[1]].contiguous(), rows[:, x.shape[1] :].contiguous(), weight
 
 
 class DaggerRecorder:
@@ -146,7 +129,6 @@ class _Dagger(FeedbackTrainer):
         self.defenders = layout_set(self.scenario, self.layout_seed, [self.layout_seed])[1]
         self.x = torch.zeros(0, self.ctrl.policy.obs_dim)
         self.y = torch.zeros(0, 3)
-        self.w = torch.zeros(0)  # how many recorded decisions each (merged) sample stands for
 
     def seeds(self, round_: int) -> list[int]:
         return layout_cycle(self.layout_seed, self.pool, self.d.layouts, self.d.include_nominal, round_)
@@ -155,15 +137,14 @@ class _Dagger(FeedbackTrainer):
         return layout_set(self.scenario, self.layout_seed, self.seeds(round_), self.d.runs // self.d.layouts)[0]
 
     def state(self) -> dict[str, Any]:
-        return {"x": self.x, "y": self.y, "w": self.w}
+        return {"x": self.x, "y": self.y}
 
     def load(self, data: dict[str, Any]) -> None:
         x, y = data["x"], data["y"]
-        w = data.get("w", torch.ones(len(x)) if isinstance(x, torch.Tensor) else None)  # before merging: one each
-        if not (isinstance(x, torch.Tensor) and isinstance(y, torch.Tensor) and isinstance(w, torch.Tensor)
-                and x.shape[:1] == y.shape[:1] == w.shape and x.shape[1:] == self.x.shape[1:] and y.shape[1:] == (3,)):
+        if not (isinstance(x, torch.Tensor) and isinstance(y, torch.Tensor) and x.shape[:1] == y.shape[:1]
+                and x.shape[1:] == self.x.shape[1:] and y.shape[1:] == (3,)):
             raise ValueError("the checkpoint's samples do not match the policy's observation size")
-        self.x, self.y, self.w = merge_samples(x, y, w.float()) if "w" not in data else (x, y, w)
+        self.x, self.y = x, y
 
     def collect(self, round_: int) -> tuple[torch.Tensor, torch.Tensor, float, float]:
         """Round ``round_``'s samples, the acting controller's P0 survival and the teacher's seconds."""
@@ -188,34 +169,27 @@ class _Dagger(FeedbackTrainer):
         opt = torch.optim.Adam(pol.parameters(), lr=d.lr)
         y = self.y.clamp(-0.995, 0.995)  # inside tanh's range
         gen = torch.Generator().manual_seed(1_000_003 * self.cfg.seed + round_)
-        n, mse, weight = len(self.x), float("nan"), float(self.w.sum())
+        n, mse = len(self.x), float("nan")
         for _ in range(d.epochs):
             total = 0.0
             for idx in torch.randperm(n, generator=gen).split(d.batch_size):
-                w = self.w[idx]
-                w_sum = w.sum()
-                loss = ((pol(self.x[idx]) - y[idx]).square().mean(-1) * w).sum() / w_sum  # the decisions' mean
+                loss = (pol(self.x[idx]) - y[idx]).square().mean()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                total += float(loss.detach()) * float(w_sum)
-            mse = total / max(weight, 1.0)
+                total += float(loss.detach()) * len(idx)
+            mse = total / max(n, 1)
         pol.eval()
         return mse
 
     def step(self, it: int) -> tuple[dict[str, float], dict[str, str], float]:
         x, y, acting, teacher_s = self.collect(it)
-        self.x, self.y, self.w = merge_samples(torch.cat([self.x, x]), torch.cat([self.y, y]),
-                                               torch.cat([self.w, torch.ones(len(x))]))
+        self.x, self.y = torch.cat([self.x, x]), torch.cat([self.y, y])
         mse = self.fit(it)
-        weight = float(self.w.sum())
-        mean = (self.y * self.w[:, None]).sum(0) / weight
-        label_var = float(((self.y - mean).square() * self.w[:, None]).sum(0).mean() / max(weight - 1.0, 1.0))
-        scalars = {"dagger/samples": weight, "dagger/new_samples": float(len(x)),
-                   "dagger/distinct_samples": float(len(self.x)),
-                   "dagger/fit_mse": mse, "dagger/label_var": label_var,
+        scalars = {"dagger/samples": float(len(self.x)), "dagger/new_samples": float(len(x)),
+                   "dagger/fit_mse": mse, "dagger/label_var": float(self.y.var(0).mean()),
                    "dagger/acting_survival": acting, "dagger/teacher_s": teacher_s}
-        postfix = {"samples": str(int(weight)), "distinct": str(len(self.x)), "mse": f"{mse:.3g}", "acting": f"{acting:.2f}"}
+        postfix = {"samples": str(len(self.x)), "mse": f"{mse:.3g}", "acting": f"{acting:.2f}"}
         return scalars, postfix, self.d.runs * self.scenario.t_final
 
 

@@ -111,35 +111,3 @@ def test_dagger_config_schema(tmp_path) -> None:
     with pytest.raises(ValueError, match="no_such_controller"):  # a bad teacher fails before any round
         train(TrainConfig(**{**TINY, "dagger": {**TINY["dagger"], "teacher": "no_such_controller"}}),
               tmp_path / "bad", progress=False)
-
-
-def test_merge_samples_keeps_equal_decisions_once_with_their_count() -> None:
-    """Merged samples: each distinct (obs, label) once, weights summing to the decisions; any
-    count-weighted mean over them equals the plain mean over the decisions (the fit's loss)."""
-    from train.trainers.dagger import merge_samples
-
-    gen = torch.Generator().manual_seed(0)
-    base_x, base_y = torch.randn(5, 4, generator=gen), torch.randn(5, 3, generator=gen)
-    pick = torch.tensor([0, 1, 1, 2, 0, 0, 3, 4, 4, 4, 1])
-    x, y = base_x[pick], base_y[pick]
-    y[-1, 0] += 1e-3  # the same observation with another label is another sample
-    mx, my, mw = merge_samples(x, y, torch.ones(len(x)))
-    assert len(mx) == 6 and float(mw.sum()) == len(x)
-    assert sorted(mw.tolist()) == [1.0, 1.0, 1.0, 2.0, 3.0, 3.0]
-    f = lambda a, b: (a.sum(-1) * b.prod(-1)).square()  # noqa: E731  any per-sample loss
-    assert torch.allclose((f(mx, my) * mw).sum() / mw.sum(), f(x, y).mean(), rtol=1e-6)
-    again = merge_samples(torch.cat([mx, x[:3]]), torch.cat([my, y[:3]]), torch.cat([mw, torch.ones(3)]))
-    assert len(again[0]) == 6 and float(again[2].sum()) == len(x) + 3  # merging merged sets: counts add
-
-
-def test_dagger_checkpoint_without_weights_loads_as_one_per_decision() -> None:
-    """A checkpoint written before samples were merged (x, y only) resumes with every row a decision."""
-    tr = _Dagger(TrainConfig(**TINY), load_scenario("small_20v5", **OVR))
-    d = tr.ctrl.policy.obs_dim
-    x = torch.randn(4, d)
-    tr.load({"x": torch.cat([x, x[:1]]), "y": torch.zeros(5, 3)})
-    assert len(tr.x) == 4 and float(tr.w.sum()) == 5.0
-    tr.load(tr.state())
-    assert len(tr.x) == 4 and float(tr.w.sum()) == 5.0
-    with pytest.raises(ValueError, match="observation size"):
-        tr.load({"x": torch.zeros(3, d), "y": torch.zeros(3, 3), "w": torch.ones(2)})
