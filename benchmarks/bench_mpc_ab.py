@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                           importlib.import_module("train_old.evaluation").evaluate_controller)
         arms.append(args.rev)
     walls: dict[str, list[float]] = {a: [] for a in arms}
+    cpus: dict[str, list[float]] = {a: [] for a in arms}
     res: dict[str, dict] = {}
     for r in range(args.repeats):
         for a in arms:
@@ -97,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             out = evaluate(ctrl, sc, "P0", args.runs, args.seed, 0)
             w, cpu = time.perf_counter() - t0, time.process_time() - c0
             walls[a].append(w)
+            cpus[a].append(cpu)
             cost = ctrl.cost_summary() if hasattr(ctrl, "cost_summary") else {}
             res[a] = dict(out, **cost)
             print(f"{a}, run {r}: {w:.1f} s wall, {cpu:.1f} s CPU (load {os.getloadavg()[0]:.2f}); re-plans {cost.get('replans')}, "
@@ -104,14 +106,16 @@ def main(argv: list[str] | None = None) -> int:
                   f"({cost.get('replan_s_per_engagement', float('nan')):.4f} s / engagement)", flush=True)
     native_step.use_native_step(True)
     med = {a: statistics.median(v) for a, v in walls.items()}
+    med_cpu = {a: statistics.median(v) for a, v in cpus.items()}
     print(f"{args.controller} on {args.scenario}, {args.runs} P0 runs, seed {args.seed}, {torch.get_num_threads()} thread(s)")
-    print("| arm | wall median (s) | HVU survival (95 % CI) | attackers destroyed |")
-    print("|---|---|---|---|")
+    print("| arm | wall median (s) | CPU median (s) | HVU survival (95 % CI) | attackers destroyed |")
+    print("|---|---|---|---|---|")
     for a in arms:
         h, ad = res[a]["hvu_survival"], res[a]["attackers_destroyed"]
-        print(f"| {a} | {med[a]:.1f} | {h['mean']:.3f} ({h['lo']:.3f}-{h['hi']:.3f}) | {ad['mean']:.2f} |")
+        print(f"| {a} | {med[a]:.1f} | {med_cpu[a]:.1f} | {h['mean']:.3f} ({h['lo']:.3f}-{h['hi']:.3f}) | {ad['mean']:.2f} |")
     for a in arms[1:]:
-        print(f"speed-up {a} / {arms[0]}: {med[a] / med[arms[0]]:.2f}x")
+        print(f"speed-up {a} / {arms[0]}: {med[a] / med[arms[0]]:.2f}x wall, {med_cpu[a] / med_cpu[arms[0]]:.2f}x CPU "
+              "(one thread: CPU is the wall of a quiet machine)")
     if args.rev and arms[0] in res:
         new, old = res[arms[0]]["per_run"]["hvu_alive"], res[args.rev]["per_run"]["hvu_alive"]
         print(f"paired HVU survival, {arms[0]} - {args.rev}: {float(new.mean() - old.mean()):+.3f} "
