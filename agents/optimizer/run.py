@@ -71,6 +71,14 @@ class OptimizeConfig:
     run returns the iterate of the highest P0 survival; 0 (the default here, so that library
     callers such as the comparisons and sweeps keep their plans; ``swarm optimize`` defaults to 5):
     the model's best iterate is returned.
+    ``p0_screen_runs`` n > 0 (default 50, below ``p0_select_runs``): the selection in two stages
+    at a fraction of the cost. Every validated iterate is first flown on the first n validation
+    draws per layout (the screen); at the end of the run the ``p0_finalists`` best screened
+    iterates and the model's best are flown on all ``p0_select_runs`` draws and the best of those
+    is returned. Common random numbers make the screen rank iterates far more finely than its
+    standard error says (the iterates share their draws); the finalists' scores are on the same
+    draws as the one-stage selection's. 0 (or n >= ``p0_select_runs``): one stage, every
+    validated iterate on all ``p0_select_runs`` draws.
     """
 
     scenario: str = "paper_100v25"
@@ -91,7 +99,9 @@ class OptimizeConfig:
     time_limit: float | None = None  # a safety stop (seconds): the run checkpoints and fails loudly
     overrides: dict[str, Any] = field(default_factory=dict)  # scenario field overrides
     p0_select_every: int = 0  # k > 0: validate every k-th iterate in P0, return the best (swarm optimize: 5)
-    p0_select_runs: int = 200  # validation draws per layout
+    p0_select_runs: int = 200  # validation draws per layout (the finalists' when screening)
+    p0_screen_runs: int = 50  # the screen's draws per layout (0: no screen, every iterate on p0_select_runs)
+    p0_finalists: int = 3  # screened iterates re-flown on p0_select_runs draws (besides the model's best)
     p0_runs: int = 32  # mode P0: realisations per layout of the objective's sample
     p0_resample_every: int = 0  # mode P0: new draws every this many iterations (0: one fixed sample)
     init: str | None = None  # a trajectory file (swarm optimize's trajectory.npz): the "init" start
@@ -99,14 +109,14 @@ class OptimizeConfig:
     def __post_init__(self) -> None:
         self.starts = tuple(self.starts)
         ints = ("order", "layout_seed", "iters", "stationary_iters", "layouts", "checkpoint_every", "p0_select_every",
-                "p0_select_runs", "p0_runs", "p0_resample_every")
+                "p0_select_runs", "p0_screen_runs", "p0_finalists", "p0_runs", "p0_resample_every")
         for name in ints:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise ValueError(f"{name} must be an integer, got {v!r}")
         for name, lo in (("iters", 0), ("stationary_iters", 0), ("layout_seed", 0), ("layouts", 1),
                          ("checkpoint_every", 1), ("order", 3), ("p0_select_every", 0), ("p0_select_runs", 2),
-                         ("p0_runs", 2), ("p0_resample_every", 0)):
+                         ("p0_screen_runs", 0), ("p0_finalists", 1), ("p0_runs", 2), ("p0_resample_every", 0)):
             if getattr(self, name) < lo:
                 raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)!r}")
         for name in ("lr", "lr_final"):
@@ -129,13 +139,20 @@ class OptimizeConfig:
         if ("init" in self.starts) != (self.init is not None):
             raise ValueError("init: the 'init' start needs init=<trajectory file>, and init needs 'init' in starts")
         check_dtype(self.dtype)
+        if self.p0_screen_runs == 1:
+            raise ValueError("p0_screen_runs must be 0 (no screen) or >= 2 validation draws, got 1")
         if self.mode not in ("P0", "P1", "P2", "P3"):
             raise ValueError(f"mode must be P1, P2, P3 (autograd) or P0 (the Monte Carlo objective), got {self.mode!r}")
 
     def problem(self) -> dict[str, Any]:
         """The fields that define the problem and its iterates (what a checkpoint must match)."""
-        skip = {"checkpoint_every", "time_limit"}
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if k not in skip}
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()
+                if k not in ("checkpoint_every", "time_limit")}
+
+    @property
+    def p0_screening(self) -> bool:
+        """Whether the P0 selection screens (two stages, :class:`OptimizeConfig`'s docstring)."""
+        return self.p0_select_every > 0 and 0 < self.p0_screen_runs < self.p0_select_runs
 
 
 START_KINDS = ("heuristic", "stationary", "init")
@@ -253,9 +270,11 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
     """Projected Adam over the free control points from each start; the best iterate wins.
 
     "Best": the highest P0 survival on the validation draws when ``cfg.p0_select_every`` > 0
-    (the iterates validated: every k-th, and each start's last and model-best), else the lowest
-    objective. The result's ``selection`` keeps every validated iterate's objective and P0
-    survival, and the model-best iterate.
+    (the iterates validated: every k-th, and each start's last and model-best; when
+    ``cfg.p0_screening``, those are screened on ``cfg.p0_screen_runs`` draws and the finalists
+    re-flown on ``cfg.p0_select_runs``), else the lowest objective. The result's ``selection``
+    keeps every validated iterate's objective and P0 survival (``stage`` "screen" or "final";
+    one-stage rows are "final"), and the model-best iterate.
 
     Args:
         cfg: the settings.
@@ -285,7 +304,7 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
     problem = {**cfg.problem(), "scenario_resolved": obj.scenario.to_dict()}
 
     state: dict[str, Any] = dict(start_idx=0, adam=None, best=None, starts=[], history=[], elapsed=0.0,
-                                 start_label="", start_info=None, p0_rows=[], p0_best=None)
+                                 start_label="", start_info=None, p0_rows=[], p0_best=None, p0_cands=[])
     ckpt = Path(checkpoint) if checkpoint is not None else None
     if resume:
         if ckpt is None or not ckpt.exists():
@@ -295,6 +314,7 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
         say(f"resumed from {ckpt}: start {state['start_idx']}, iteration {(state['adam'] or {}).get('it', 0)}")
     elapsed0 = float(state.get("elapsed", 0.0))
     validator = P0Validator(_geometry(obj), cfg.p0_select_runs) if cfg.p0_select_every > 0 else None
+    screen = P0Validator(_geometry(obj), cfg.p0_screen_runs) if cfg.p0_screening else None
 
     def save_ckpt() -> None:
         if ckpt is not None:
@@ -315,19 +335,33 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
         interrupted["flag"] = True
         say("interrupt: stopping at the next iteration boundary (Ctrl-C again to stop at once)")
 
-    def validate(start: str, it: int, x: np.ndarray, info: dict[str, float]) -> None:
-        if validator is None or interrupted["flag"] or any(r["start"] == start and r["it"] == it for r in state["p0_rows"]):
+    def rank(row: dict[str, Any]) -> tuple[float, float]:
+        return (row["p0_survival_rb"], -row["objective"])  # a tie goes to the iterate the model ranks better
+
+    def validate(start: str, it: int, x: np.ndarray, info: dict[str, float], final: bool = False) -> None:
+        stage = "final" if (final or screen is None) else "screen"
+        if validator is None or interrupted["flag"] or any(
+                r["start"] == start and r["it"] == it and r.get("stage", "final") == stage for r in state["p0_rows"]):
             return
-        v = validator(x)
-        row = dict(start=start, it=int(it), objective=float(info["objective"]), one_minus_q0=float(info["one_minus_q0"]),
-                   p0_survival=v["survival"], p0_lo=v["lo"], p0_hi=v["hi"], p0_survival_rb=v["survival_rb"],
-                   p0_se_rb=v["se_rb"], p0_attackers_destroyed=v["attackers_destroyed"],
+        v = (validator if stage == "final" else screen)(x)
+        row = dict(start=start, it=int(it), stage=stage, objective=float(info["objective"]),
+                   one_minus_q0=float(info["one_minus_q0"]), p0_survival=v["survival"], p0_lo=v["lo"], p0_hi=v["hi"],
+                   p0_survival_rb=v["survival_rb"], p0_se_rb=v["se_rb"], p0_attackers_destroyed=v["attackers_destroyed"],
                    p0_defenders_lost=v["defenders_lost"], p0_runs=v["runs"])
         state["p0_rows"].append(row)
+        if stage == "screen":  # a candidate for the finals
+            state["p0_cands"].append(dict(x=np.array(x, dtype=np.float64), row=row, info=dict(info), start=start))
+            return
         b = state["p0_best"]
-        # the highest P0 survival; a tie goes to the iterate the model ranks better
-        if b is None or (row["p0_survival_rb"], -row["objective"]) > (b["row"]["p0_survival_rb"], -b["row"]["objective"]):
+        if b is None or rank(row) > rank(b["row"]):
             state["p0_best"] = dict(x=np.array(x, dtype=np.float64), row=row, info=dict(info), start=start)
+
+    def finals() -> None:
+        """The screen's ``p0_finalists`` best and the model's best, flown on all the validation draws."""
+        cands = sorted(state["p0_cands"], key=lambda c: rank(c["row"]), reverse=True)[:cfg.p0_finalists]
+        b = state["best"]
+        for c in [*cands, dict(x=b["x"], info=b["info"], start=b["start"], row=dict(it=b["it"]))]:
+            validate(c["start"], c["row"]["it"], c["x"], c["info"], final=True)
 
     old_handler = None
     if threading.current_thread() is threading.main_thread():
@@ -404,16 +438,23 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
 
     best = state["best"]
     selection = None
+    if screen is not None:  # an interrupt here keeps the finals flown so far (--resume flies the rest)
+        try:
+            finals()
+        finally:
+            save_ckpt()
     if validator is not None:
         pb = state["p0_best"]
         selection = dict(rows=state["p0_rows"], every=cfg.p0_select_every, runs=cfg.p0_select_runs,
+                         screen_runs=cfg.p0_screen_runs if screen is not None else 0,
+                         finalists=cfg.p0_finalists if screen is not None else 0,
                          seed=validator.seed, chosen=dict(pb["row"]),
                          model_best=dict(x=best["x"], start=best["start"], it=best["it"], info=best["info"]))
         say(f"P0 selection: iteration {pb['row']['it']} of start {pb['start']} (P0 survival "
             f"{pb['row']['p0_survival_rb']:.3f} on {validator.runs} validation draws per layout; the model's best, "
             f"iteration {best['it']}, "
-            + next((f"{r['p0_survival_rb']:.3f}" for r in state["p0_rows"]
-                    if r["start"] == best["start"] and r["it"] == best["it"]), "n/a") + ")")
+            + next((f"{r['p0_survival_rb']:.3f}" for r in state["p0_rows"] if r["start"] == best["start"]
+                    and r["it"] == best["it"] and r.get("stage", "final") == "final"), "n/a") + ")")
         best = dict(x=pb["x"], loss=pb["row"]["objective"], info=pb["info"], start=pb["start"], it=pb["row"]["it"])
     assert proj.violation(best["x"]) <= 1e-9, "best iterate violates the acceleration bound"
     meta = dict(objective_value=best["loss"], one_minus_q0=best["info"]["one_minus_q0"], start=best["start"],

@@ -140,6 +140,37 @@ def test_selection_returns_the_best_iterate_under_p0_and_keeps_every_validated_o
     assert OptimizeConfig().p0_select_every == 0  # library default: the model's best (swarm optimize: 5)
 
 
+def test_screened_selection_flies_the_finalists_on_all_draws_and_returns_the_best_of_them(tmp_path) -> None:
+    cfg = OptimizeConfig(scenario="small_20v5", mode="P2", order=4, starts=("stationary",), stationary_iters=6,
+                         lr=1.0, overrides=TINY, p0_select_every=1, p0_select_runs=40, p0_screen_runs=10,
+                         p0_finalists=2)
+    assert cfg.p0_screening
+    res = optimize_trajectories(cfg, progress=False)
+    rows = res.selection["rows"]
+    screen = [r for r in rows if r["stage"] == "screen"]
+    final = [r for r in rows if r["stage"] == "final"]
+    assert {r["it"] for r in screen} == set(range(7)) and all(r["p0_runs"] == 10 for r in screen)
+    top = sorted(screen, key=lambda r: (r["p0_survival_rb"], -r["objective"]), reverse=True)[:2]
+    model_it = res.selection["model_best"]["it"]
+    assert {r["it"] for r in final} == {r["it"] for r in top} | {model_it}  # the finalists and the model's best
+    assert all(r["p0_runs"] == 40 for r in final)
+    best = max(final, key=lambda r: (r["p0_survival_rb"], -r["objective"]))
+    assert res.selection["chosen"] == best and res.selection["screen_runs"] == 10
+    assert P0Validator(res.objective, 40)(res.x)["survival_rb"] == pytest.approx(best["p0_survival_rb"])
+    assert P0Validator(res.objective, 10)(res.x)["survival_rb"] == pytest.approx(
+        next(r["p0_survival_rb"] for r in screen if r["it"] == best["it"]))
+    from train.commands.optimize import write_selection
+
+    write_selection(res, tmp_path)
+    assert "stage" in (tmp_path / "p0_selection.csv").read_text().splitlines()[0]
+
+
+@pytest.mark.parametrize("bad", [dict(p0_screen_runs=1), dict(p0_screen_runs=-1), dict(p0_finalists=0)])
+def test_screen_settings_are_checked(bad) -> None:
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        OptimizeConfig(**bad)
+
+
 def _interrupting(monkeypatch, at: int, how: str) -> None:
     """Make the ``at``-th gradient evaluation send SIGINT (``signal``) or raise KeyboardInterrupt."""
     calls = {"n": 0}

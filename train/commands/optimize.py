@@ -76,7 +76,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="validate every k-th iterate (and each start's last and model-best) in P0 on fixed validation "
                         "draws (a seed no evaluation uses) and return the best under P0; 0: return the model's best "
                         "(default 5)")
-    p.add_argument("--p0-select-runs", type=_count2, default=200, help="P0 validation draws per layout (default 200)")
+    p.add_argument("--p0-select-runs", type=_count2, default=200,
+                   help="P0 validation draws per layout (the finalists' when screening; default 200)")
+    p.add_argument("--p0-screen-runs", type=_count0, default=50,
+                   help="screen every validated iterate on the first n validation draws and fly only the finalists "
+                        "on all --p0-select-runs (0, or n >= --p0-select-runs: no screen; default 50)")
+    p.add_argument("--p0-finalists", type=int_range(1, 10_000, "p0_finalists"), default=3,
+                   help="screened iterates flown on all the validation draws, besides the model's best (default 3)")
     p.add_argument("--p0-runs", type=_count2, default=32, help="--mode P0: realisations per layout of the sample (default 32)")
     p.add_argument("--p0-resample-every", type=_count0, default=0,
                    help="--mode P0: new draws every this many iterations (default 0: one fixed sample, SAA)")
@@ -176,6 +182,7 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
                          w_defenders=args.w_defenders, layouts=args.layouts, dtype=args.dtype,
                          checkpoint_every=args.checkpoint_every, time_limit=args.time_limit, overrides=overrides,
                          p0_select_every=args.p0_select_every, p0_select_runs=args.p0_select_runs,
+                         p0_screen_runs=getattr(args, "p0_screen_runs", 0), p0_finalists=getattr(args, "p0_finalists", 3),
                          p0_runs=args.p0_runs, p0_resample_every=args.p0_resample_every, init=args.init)
     out = Path(args.out)
     config = {"optimize": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
@@ -201,7 +208,7 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
     return res, results
 
 
-SELECTION_COLUMNS = ("start", "it", "objective", "one_minus_q0", "p0_survival", "p0_lo", "p0_hi", "p0_survival_rb",
+SELECTION_COLUMNS = ("start", "it", "stage", "objective", "one_minus_q0", "p0_survival", "p0_lo", "p0_hi", "p0_survival_rb",
                      "p0_se_rb", "p0_attackers_destroyed", "p0_defenders_lost", "p0_runs")
 
 
@@ -223,17 +230,20 @@ def write_selection(res, out: Path) -> dict[str, str]:
     w = csv.DictWriter(buf, fieldnames=SELECTION_COLUMNS, lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: r[k] for k in SELECTION_COLUMNS})
+        w.writerow({k: r.get(k, "final") if k == "stage" else r[k] for k in SELECTION_COLUMNS})
     atomic_write_text(out / "p0_selection.csv", buf.getvalue())
     write_json(out / "p0_selection.json", dict(rows=rows, chosen=sel["chosen"], every=sel["every"], runs=sel["runs"],
-                                               seed=sel["seed"], model_best={k: v for k, v in sel["model_best"].items()
+                                               screen_runs=sel.get("screen_runs", 0),
+                                               finalists=sel.get("finalists", 0), seed=sel["seed"], model_best={k: v for k, v in sel["model_best"].items()
                                                                              if k != "x"}))
     mb = sel["model_best"]
     obj.trajectory(mb["x"], objective_value=mb["info"]["objective"], one_minus_q0=mb["info"]["one_minus_q0"],
                    start=mb["start"], iteration=mb["it"], selected_by="model").save(out / "trajectory_model_best.npz")
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.8, 5.6), sharex=True)
     for k, s in enumerate(sorted({r["start"] for r in rows})):
-        rs = [r for r in rows if r["start"] == s]
+        rs = [r for r in rows if r["start"] == s and r.get("stage", "final") == "screen"] or \
+            [r for r in rows if r["start"] == s]  # the screen's curve (every validated iterate) when screening
+        fin = [r for r in rows if r["start"] == s and r.get("stage", "final") == "final"] if rs[0].get("stage") == "screen" else []
         it = [r["it"] for r in rs]
         hs = [h for h in (getattr(res, "history", None) or []) if h["start"] == s]
         if hs:  # every iteration's objective, the validated ones marked
@@ -242,7 +252,12 @@ def write_selection(res, out: Path) -> dict[str, str]:
                 label=f"start: {s}")
         y = [r["p0_survival_rb"] for r in rs]
         e = [1.96 * r["p0_se_rb"] for r in rs]
-        a2.errorbar(it, y, yerr=e, marker="o", ms=3, capsize=2, color=f"C{k}", label=f"start: {s}")
+        a2.errorbar(it, y, yerr=e, marker="o", ms=3, capsize=2, color=f"C{k}", label=f"start: {s}"
+                    + (f" (screen, {rs[0]['p0_runs']} draws)" if fin else ""))
+        if fin:
+            a2.errorbar([r["it"] for r in fin], [r["p0_survival_rb"] for r in fin],
+                        yerr=[1.96 * r["p0_se_rb"] for r in fin], marker="s", ms=5, capsize=2, ls="none",
+                        mfc="none", color=f"C{k}", label=f"finalists ({fin[0]['p0_runs']} draws)")
     ch = sel["chosen"]
     a2.plot([ch["it"]], [ch["p0_survival_rb"]], marker="*", ms=14, color="crimson", ls="none",
             label=f"selected: {ch['start']} iteration {ch['it']}")
@@ -252,7 +267,9 @@ def write_selection(res, out: Path) -> dict[str, str]:
     a2.set_xlabel("Adam iteration")
     a2.xaxis.set_major_locator(MaxNLocator(integer=True))
     a1.set_title(f"{obj.scenario.name}: the {obj.mode} objective and P0 survival of the iterates\n"
-                 f"({sel['runs']} validation draws per layout, the same for every iterate)", fontsize=10)
+                 + (f"(screen: the first {sel['screen_runs']} of {sel['runs']} validation draws per layout; finalists: all; "
+                  "the same draws for every iterate)" if sel.get("screen_runs") else
+                  f"({sel['runs']} validation draws per layout, the same for every iterate)"), fontsize=10)
     for a in (a1, a2):
         a.grid(alpha=0.3)
         a.legend(fontsize=8)

@@ -66,7 +66,7 @@ def _opt_args(args, scenario: str, mode: str, out: Path, overrides: list[str]) -
         scenario=scenario, mode=mode, order=args.order, out=str(out), layout_seed=args.layout_seed,
         iters=args.iters, stationary_iters=args.stationary_iters, starts="heuristic,stationary", lr=0.3,
         lr_final=0.03, objective="log_hazard", w_attackers=None, w_defenders=0.0, layouts=1, dtype="float32",
-        time_limit=args.time_limit, p0_select_every=0, p0_select_runs=200, p0_runs=32, p0_resample_every=0, init=None,
+        time_limit=args.time_limit, p0_select_every=0, p0_select_runs=200, p0_screen_runs=0, p0_finalists=3, p0_runs=32, p0_resample_every=0, init=None,
         checkpoint_every=5, resume=(out / "checkpoint.pt").exists(), set=overrides, threads=None,
         no_progress=args.no_progress)
 
