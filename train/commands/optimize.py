@@ -267,8 +267,8 @@ def write_selection(res, out: Path) -> dict[str, str]:
     a2.set_xlabel("Adam iteration")
     a2.xaxis.set_major_locator(MaxNLocator(integer=True))
     a1.set_title(f"{obj.scenario.name}: the {obj.mode} objective and P0 survival of the iterates\n"
-                 + (f"(screen: the first {sel['screen_runs']} of {sel['runs']} validation draws per layout; finalists: all; "
-                  "the same draws for every iterate)" if sel.get("screen_runs") else
+                 + (f"(screen: the first {sel['screen_runs']} of {sel['runs']} validation draws per layout, finalists: all\n"
+                  "of them; the same draws for every iterate)" if sel.get("screen_runs") else
                   f"({sel['runs']} validation draws per layout, the same for every iterate)"), fontsize=10)
     for a in (a1, a2):
         a.grid(alpha=0.3)
