@@ -74,10 +74,10 @@ class OptimizeConfig:
     ``p0_screen_runs`` n > 0 (default 50, below ``p0_select_runs``): the selection in two stages
     at a fraction of the cost. Every validated iterate is first flown on the first n validation
     draws per layout (the screen); at the end of the run the ``p0_finalists`` best screened
-    iterates and the model's best are flown on all ``p0_select_runs`` draws and the best of those
-    is returned. Common random numbers make the screen rank iterates far more finely than its
-    standard error says (the iterates share their draws); the finalists' scores are on the same
-    draws as the one-stage selection's. 0 (or n >= ``p0_select_runs``): one stage, every
+    iterates are flown on all ``p0_select_runs`` draws and the best of those is returned (the
+    model's best among them only if the screen ranks it there). Common random numbers make the
+    screen rank iterates far more finely than its standard error says (the iterates share their
+    draws); the finalists' scores are on the same draws as the one-stage selection's. 0 (or n >= ``p0_select_runs``): one stage, every
     validated iterate on all ``p0_select_runs`` draws.
     """
 
@@ -101,7 +101,7 @@ class OptimizeConfig:
     p0_select_every: int = 0  # k > 0: validate every k-th iterate in P0, return the best (swarm optimize: 5)
     p0_select_runs: int = 200  # validation draws per layout (the finalists' when screening)
     p0_screen_runs: int = 50  # the screen's draws per layout (0: no screen, every iterate on p0_select_runs)
-    p0_finalists: int = 3  # screened iterates re-flown on p0_select_runs draws (besides the model's best)
+    p0_finalists: int = 3  # screened iterates re-flown on p0_select_runs draws
     p0_runs: int = 32  # mode P0: realisations per layout of the objective's sample
     p0_resample_every: int = 0  # mode P0: new draws every this many iterations (0: one fixed sample)
     init: str | None = None  # a trajectory file (swarm optimize's trajectory.npz): the "init" start
@@ -357,10 +357,9 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
             state["p0_best"] = dict(x=np.array(x, dtype=np.float64), row=row, info=dict(info), start=start)
 
     def finals() -> None:
-        """The screen's ``p0_finalists`` best and the model's best, flown on all the validation draws."""
-        cands = sorted(state["p0_cands"], key=lambda c: rank(c["row"]), reverse=True)[:cfg.p0_finalists]
-        b = state["best"]
-        for c in [*cands, dict(x=b["x"], info=b["info"], start=b["start"], row=dict(it=b["it"]))]:
+        """The screen's ``p0_finalists`` best, flown on all the validation draws (the model's best is
+        one of them only if the screen ranks it there: its screen row is its score otherwise)."""
+        for c in sorted(state["p0_cands"], key=lambda c: rank(c["row"]), reverse=True)[:cfg.p0_finalists]:
             validate(c["start"], c["row"]["it"], c["x"], c["info"], final=True)
 
     old_handler = None
@@ -453,8 +452,9 @@ def optimize_trajectories(cfg: OptimizeConfig, checkpoint: str | Path | None = N
         say(f"P0 selection: iteration {pb['row']['it']} of start {pb['start']} (P0 survival "
             f"{pb['row']['p0_survival_rb']:.3f} on {validator.runs} validation draws per layout; the model's best, "
             f"iteration {best['it']}, "
-            + next((f"{r['p0_survival_rb']:.3f}" for r in state["p0_rows"] if r["start"] == best["start"]
-                    and r["it"] == best["it"] and r.get("stage", "final") == "final"), "n/a") + ")")
+            + next((f"{r['p0_survival_rb']:.3f} on {r['p0_runs']} draws" for r in sorted(
+                state["p0_rows"], key=lambda r: r.get("stage", "final") != "final")
+                if r["start"] == best["start"] and r["it"] == best["it"]), "n/a") + ")")
         best = dict(x=pb["x"], loss=pb["row"]["objective"], info=pb["info"], start=pb["start"], it=pb["row"]["it"])
     assert proj.violation(best["x"]) <= 1e-9, "best iterate violates the acceleration bound"
     meta = dict(objective_value=best["loss"], one_minus_q0=best["info"]["one_minus_q0"], start=best["start"],

@@ -151,8 +151,7 @@ def test_screened_selection_flies_the_finalists_on_all_draws_and_returns_the_bes
     final = [r for r in rows if r["stage"] == "final"]
     assert {r["it"] for r in screen} == set(range(7)) and all(r["p0_runs"] == 10 for r in screen)
     top = sorted(screen, key=lambda r: (r["p0_survival_rb"], -r["objective"]), reverse=True)[:2]
-    model_it = res.selection["model_best"]["it"]
-    assert {r["it"] for r in final} == {r["it"] for r in top} | {model_it}  # the finalists and the model's best
+    assert {r["it"] for r in final} == {r["it"] for r in top}  # the screen's 2 best, on all 40 draws
     assert all(r["p0_runs"] == 40 for r in final)
     best = max(final, key=lambda r: (r["p0_survival_rb"], -r["objective"]))
     assert res.selection["chosen"] == best and res.selection["screen_runs"] == 10

@@ -82,7 +82,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="screen every validated iterate on the first n validation draws and fly only the finalists "
                         "on all --p0-select-runs (0, or n >= --p0-select-runs: no screen; default 50)")
     p.add_argument("--p0-finalists", type=int_range(1, 10_000, "p0_finalists"), default=3,
-                   help="screened iterates flown on all the validation draws, besides the model's best (default 3)")
+                   help="the screen's best iterates flown on all the validation draws (default 3)")
     p.add_argument("--p0-runs", type=_count2, default=32, help="--mode P0: realisations per layout of the sample (default 32)")
     p.add_argument("--p0-resample-every", type=_count0, default=0,
                    help="--mode P0: new draws every this many iterations (default 0: one fixed sample, SAA)")
