@@ -1,13 +1,21 @@
-"""Held-out, paired comparison of SB3 policies with greedy pursuit (issue 28's "must show").
+"""Held-out, paired comparison of trained policies with greedy pursuit (issue 28's "must show").
 
-small_20v5 (or the run's scenario), P0, L held-out attacker layouts (never used to fit anything)
+small_20v5 (or the first run's scenario), P0, L held-out attacker layouts (never used to fit anything)
 against the defenders of layout seed 0, R runs each, one simulator seed: every controller meets the
 same layouts and P0 draws. Prints each controller's HVU survival (mean over layouts, normal 95 %
-interval) and its paired difference to greedy (mean of per-layout differences, t interval over the
-layouts). Policies: a run folder's final policy (``policy.pt``), its ``best_policy.pt``, and any of
-its checkpoint states (``checkpoints/ckpt_*_state.pt``, rebuilt from config.yaml, weights only).
+interval) and its paired difference to greedy and to the reference row (``--ref``: mean of per-layout
+differences, t interval over the layouts).
+
+Rows, per run folder (any trainer: SB3, apg, dagger): its final policy (``policy.pt``), the policy the
+folder loads (``best_policy.pt``, what model selection installed), with ``--ckpt`` any of its SB3
+checkpoint states (``checkpoints/ckpt_*_state.pt``, rebuilt from config.yaml), with ``--candidates``
+any of its model-selection candidates (``candidates/<n>_policy.pt``); ``--with SPEC`` adds any
+controller :func:`agents.resolve_controller` knows (a run folder, ``plan:PATH``, ``mpc:PATH``, a name).
+Weights only everywhere (no pickle).
 
     python benchmarks/issue28/heldout_pair.py runs/ppo_mappo_small [--layouts 20 --runs 50 --ckpt all]
+    python benchmarks/issue28/heldout_pair.py runs/ppo_finetune --with runs/dagger_mpc_early_small \\
+        --ref runs/dagger_mpc_early_small --candidates all
 """
 
 from __future__ import annotations
@@ -21,16 +29,36 @@ import numpy as np
 import torch
 
 
+def _wanted(arg: str, have: list[int], what: str) -> list[int]:
+    if not arg:
+        return []
+    if arg == "all":
+        return have
+    want = [int(x) for x in arg.split(",")]
+    missing = sorted(set(want) - set(have))
+    if missing:
+        raise SystemExit(f"--{what}: no {what} at {missing} (the run has {have})")
+    return want
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("run")
+    ap.add_argument("runs", nargs="*", help="`swarm train` run folders")
+    ap.add_argument("--with", dest="extra", action="append", default=[],
+                    help="another controller spec (run folder, plan:PATH, mpc:PATH, a name); repeatable")
+    ap.add_argument("--ref", default=None, help="a second reference row (its name as printed, or a --with spec)")
+    ap.add_argument("--scenario", default=None, help="the scenario when no run folder is given")
     ap.add_argument("--layouts", type=int, default=20)
-    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--runs", dest="n_runs", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--ckpt", default="", help="'all' or comma-separated timesteps of checkpoint states")
+    ap.add_argument("--ckpt", default="", help="SB3 checkpoint states: 'all' or comma-separated timesteps")
+    ap.add_argument("--candidates", default="", help="model-selection candidates: 'all' or comma-separated steps")
+    ap.add_argument("--no-greedy", action="store_true", help="leave the greedy row out (differences to --ref only)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     torch.set_num_threads(1)
+
+    import yaml
 
     from agents import resolve_controller
     from agents.policy import PolicyController
@@ -38,46 +66,67 @@ def main() -> None:
     from swarm_env.sim.rng import heldout_layout_seeds
     from train.config import load_train_config
     from train.evaluation import evaluate_controller
-    from train.trainers.sb3 import _load_state, _make_env, build_model
-    from train.trainers.selection import paired_difference
+    from train.trainers.selection import Candidates, candidate_controller, paired_difference
 
-    run = Path(a.run)
-    import yaml
-
-    raw = yaml.safe_load((run / "config.yaml").read_text())
-    cfg = load_train_config(raw.get("train", raw))
-    sc = load_scenario(cfg.scenario, **cfg.scenario_overrides)
+    if not a.runs and not a.scenario:
+        raise SystemExit("give a run folder or --scenario NAME")
+    cfgs = {}
+    for r in a.runs:
+        run = Path(r)
+        if not (run / "config.yaml").exists():
+            raise SystemExit(f"{run}: no config.yaml (not a `swarm train` run folder)")
+        raw = yaml.safe_load((run / "config.yaml").read_text())
+        cfgs[run] = load_train_config(raw.get("train", raw))
+    first = next(iter(cfgs.values()), None)
+    sc = load_scenario(a.scenario or first.scenario, **({} if a.scenario else first.scenario_overrides))
     layouts = heldout_layout_seeds(a.layouts)
-    ctrls = {"greedy": resolve_controller("greedy", sc)}
-    if (run / "policy.pt").exists():
-        ctrls["final (policy.pt)"] = PolicyController.load(run, best=False)
-    if (run / "best_policy.pt").exists():
-        ctrls["best_policy.pt"] = PolicyController.load(run, best=True)
-    if a.ckpt:
-        states = sorted((run / "checkpoints").glob("ckpt_*_state.pt"))
-        want = None if a.ckpt == "all" else {int(x) for x in a.ckpt.split(",")}
-        venv = _make_env(cfg.model_copy(update={"n_envs": 1}))
-        for st in states:
-            n = int(st.name.split("_")[1])
-            if want is not None and n not in want:
-                continue
-            model = build_model(cfg, venv, None)
-            _load_state(model, st)
-            ctrls[f"checkpoint {n}"] = PolicyController.from_model(cfg, model.policy, None, name=f"ckpt {n}")
+    ctrls = {} if a.no_greedy else {"greedy": resolve_controller("greedy", sc)}
+    for spec in a.extra:
+        ctrls[spec] = resolve_controller(spec, sc)
+    for run, cfg in cfgs.items():
+        tag = run.name
+        if (run / "policy.pt").exists():
+            ctrls[f"{tag} final"] = resolve_controller(str(run / "policy.pt"), sc)
+        if (run / "best_policy.pt").exists():
+            ctrls[f"{tag} loads (best_policy.pt)"] = resolve_controller(str(run / "best_policy.pt"), sc)
+        for n in _wanted(a.candidates, Candidates(run).steps(), "candidates"):
+            ctrls[f"{tag} candidate {n}"] = candidate_controller(run, cfg, n)
+        states = {int(p.name.split("_")[1]): p for p in sorted((run / "checkpoints").glob("ckpt_*_state.pt"))}
+        want = _wanted(a.ckpt, sorted(states), "ckpt")
+        if want:
+            if cfg.algo in ("apg", "dagger"):
+                raise SystemExit(f"--ckpt: {run} is an {cfg.algo} run; use --candidates")
+            from train.trainers.sb3 import _load_state, _make_env, build_model
+
+            venv = _make_env(cfg.model_copy(update={"n_envs": 1}))
+            for n in want:
+                model = build_model(cfg, venv, None)
+                _load_state(model, states[n])
+                ctrls[f"{tag} checkpoint {n}"] = PolicyController.from_model(cfg, model.policy, None, name=f"ckpt {n}")
+    refs = [] if a.no_greedy else ["greedy"]
+    if a.ref is not None:
+        if a.ref not in ctrls:
+            raise SystemExit(f"--ref {a.ref!r}: not a row (rows: {list(ctrls)})")
+        refs.append(a.ref)
+    if not refs:
+        raise SystemExit("--no-greedy needs --ref ROW")
     rows, by = [], {}
     for name, c in ctrls.items():
         t0 = time.perf_counter()
-        res = evaluate_controller(c, sc, mode="P0", runs=a.runs, seed=a.seed, layout_seed=0, attacker_layouts=layouts)
+        res = evaluate_controller(c, sc, mode="P0", runs=a.n_runs, seed=a.seed, layout_seed=0, attacker_layouts=layouts)
         by[name] = np.asarray(res["hvu_survival_by_layout"])
         rows.append({"controller": name, "hvu_survival": res["hvu_survival_layout_mean"],
                      "wall_s": time.perf_counter() - t0})
+        s = res["hvu_survival_layout_mean"]
+        print(f"  evaluated {name}: {s['mean']:.3f} ({rows[-1]['wall_s']:.0f} s)", flush=True)
     for r in rows:
-        r["minus_greedy"] = paired_difference(by[r["controller"]], by["greedy"])
-        s, d = r["hvu_survival"], r["minus_greedy"]
-        print(f"{r['controller']:>24}: {s['mean']:.3f} [{s['lo']:.3f}, {s['hi']:.3f}]   minus greedy "
-              f"{d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]   ({r['wall_s']:.0f} s)")
+        r["minus"] = {ref: paired_difference(by[r["controller"]], by[ref]) for ref in refs}
+        s = r["hvu_survival"]
+        diffs = "   ".join(f"minus {ref} {d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]" for ref, d in r["minus"].items())
+        print(f"{r['controller']:>44}: {s['mean']:.3f} [{s['lo']:.3f}, {s['hi']:.3f}]   {diffs}   ({r['wall_s']:.0f} s)")
     if a.out:
-        Path(a.out).write_text(json.dumps({"layouts": layouts, "runs": a.runs, "seed": a.seed, "rows": rows}, indent=1))
+        Path(a.out).write_text(json.dumps({"layouts": layouts, "runs": a.n_runs, "seed": a.seed, "refs": refs,
+                                           "by_layout": {k: v.tolist() for k, v in by.items()}, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

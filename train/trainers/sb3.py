@@ -73,7 +73,7 @@ from ..runs import (
     torch_bytes,
     write_json,
 )
-from .selection import Candidates, copy_candidate, select_policy
+from .selection import Candidates, candidate_controller, copy_candidate, select_policy
 
 __all__ = ["AnchorPenalty", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
 
@@ -136,14 +136,8 @@ def save_candidate(model, venv: VecNormalize | None, run: Path, n: int) -> None:
 
 def _select(cfg: TrainConfig, run: Path) -> dict[str, Any]:
     """:func:`train.trainers.selection.select_policy` over the run's SB3 candidates."""
-    cands = Candidates(run)
     scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
-
-    def controller(n: int) -> PolicyController:
-        norm = cands.path(n, "vecnormalize.npz")
-        return PolicyController.from_files(cfg, cands.path(n), norm if norm.exists() else None, name=f"step {n}")
-
-    return select_policy(run, cfg, scenario, controller,
+    return select_policy(run, cfg, scenario, lambda n: candidate_controller(run, cfg, n),
                          lambda n: copy_candidate(run, n, ("policy.pt", "vecnormalize.npz", "model.zip")))
 
 

@@ -34,8 +34,8 @@ import numpy as np
 
 from ..runs import write_json
 
-__all__ = ["CANDIDATES", "Candidates", "choose", "copy_candidate", "paired_difference", "select_policy",
-           "validation_layout_seeds"]
+__all__ = ["CANDIDATES", "Candidates", "candidate_controller", "choose", "copy_candidate", "paired_difference",
+           "select_policy", "validation_layout_seeds"]
 
 CANDIDATES = "candidates"
 _NAME = re.compile(r"^(\d{12})_(policy\.pt|vecnormalize\.npz|model\.zip)$")
@@ -173,6 +173,25 @@ def select_policy(run: Path, cfg: Any, scenario: Any, controller: Callable[[int]
                                    "selected_by": "validation (selection.json)", "reason": reason})
     print(f"model selection: {reason}")
     return out
+
+
+def candidate_controller(run: Path, cfg: Any, n: int) -> Any:
+    """The controller of candidate ``n`` of ``run`` (trained per ``cfg``, its TrainConfig): an
+    :class:`~agents.feedback.APGController` for ``algo: apg`` / ``dagger``, else a
+    :class:`~agents.policy.PolicyController` with the candidate's normalisation statistics.
+    Weights only (``torch.load(weights_only=True)``)."""
+    c = Candidates(run)
+    path = c.path(n)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no candidate {n} in {run} (it has {c.steps()})")
+    if cfg.algo in ("apg", "dagger"):
+        from agents.feedback import APGController, load_apg_policy
+
+        return APGController.from_config(cfg, load_apg_policy(path, cfg), name=f"{cfg.algo} {n}")
+    from agents.policy import PolicyController
+
+    norm = c.path(n, "vecnormalize.npz")
+    return PolicyController.from_files(cfg, path, norm if norm.exists() else None, name=f"step {n}")
 
 
 def copy_candidate(run: Path, n: int, kinds: tuple[str, ...]) -> None:

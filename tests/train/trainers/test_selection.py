@@ -11,7 +11,7 @@ import torch
 from swarm_env.sim.rng import HELDOUT_LAYOUT_BASE, training_layout_seeds
 from train.config import load_train_config
 from train.trainers import train
-from train.trainers.selection import Candidates, choose, paired_difference, validation_layout_seeds
+from train.trainers.selection import Candidates, candidate_controller, choose, paired_difference, validation_layout_seeds
 
 
 def test_paired_difference_interval():
@@ -46,6 +46,13 @@ def test_validation_layouts_are_from_the_training_distribution_but_disjoint():
         assert not set(validation_layout_seeds(32, seed)) & set(training_layout_seeds(256, offset=seed))
 
 
+def test_candidate_controller_names_the_missing_candidate(tmp_path):
+    Candidates(tmp_path).save(160, {"policy.pt": lambda p: p.write_bytes(b"")})
+    cfg = load_train_config(TINY)
+    with pytest.raises(FileNotFoundError, match=r"no candidate 320 .* \[160\]"):
+        candidate_controller(tmp_path, cfg, 320)
+
+
 TINY = {
     "name": "tiny_select",
     "scenario": "small_20v5",
@@ -78,6 +85,12 @@ def test_sb3_run_selects_on_validation_and_says_why(tmp_path):
     assert all(torch.equal(chosen["state_dict"][k], loaded["state_dict"][k]) for k in chosen["state_dict"])
     for c in sel["candidates"]:
         assert c["minus_final"]["lo"] <= c["minus_final"]["mean"] <= c["minus_final"]["hi"]
+    from agents.policy import PolicyController
+
+    ctrl = candidate_controller(out, load_train_config(TINY), sel["selected_step"])
+    assert isinstance(ctrl, PolicyController)
+    sd = ctrl.model.state_dict()
+    assert all(torch.equal(sd[k], loaded["state_dict"][k]) for k in loaded["state_dict"])
 
 
 APG = dict(name="apg_tiny_select", scenario="small_20v5", scenario_overrides=dict(t_final=8.0, attacker_distance=12.0),
@@ -99,6 +112,9 @@ def test_feedback_run_selects_on_validation(tmp_path):
     loaded = torch.load(out / "best_policy.pt", weights_only=True)["state_dict"]
     assert all(torch.equal(chosen[k], loaded[k]) for k in chosen)
     APGController.load(out)  # the folder loads the chosen policy
+    ctrl = candidate_controller(out, load_train_config(APG), sel["selected_step"])
+    assert isinstance(ctrl, APGController)
+    assert all(torch.equal(v, loaded[k]) for k, v in ctrl.policy.state_dict().items())
 
 
 ANCHOR = {**TINY, "name": "tiny_anchor", "select": None, "policy": {"net_arch": [32]},
