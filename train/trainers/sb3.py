@@ -308,7 +308,8 @@ class TeacherLabels(VecEnvWrapper):
         self.labels: list[np.ndarray] = []
 
     def label(self) -> np.ndarray:
-        a = (self.teacher(self.sim.state) / self._u_max).clamp(-1, 1).to(torch.float32)
+        with torch.no_grad():  # a trained teacher (the DAgger student) is a torch module
+            a = (self.teacher(self.sim.state) / self._u_max).clamp(-1, 1).to(torch.float32)
         act = a.reshape(self.num_envs, -1).numpy()
         return act - self.residual.base_actions() if self.residual is not None else act
 
@@ -539,7 +540,8 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
     xs, ys = [], []
     for _ in range(p.decisions):
         st = sim.state
-        a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
+        with torch.no_grad():  # a trained expert (the DAgger student) is a torch module
+            a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
         act = a.reshape(venv.num_envs, -1).numpy()
         if residual is not None:  # the policy's part of the expert's action
             act = act - residual.base_actions()
