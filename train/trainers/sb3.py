@@ -75,7 +75,7 @@ from ..runs import (
 )
 from .selection import Candidates, candidate_controller, copy_candidate, select_policy
 
-__all__ = ["AnchorPenalty", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
+__all__ = ["AnchorPenalty", "AtEachStep", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
 
 
 # -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
@@ -293,6 +293,50 @@ class ValueNormUpdate(BaseCallback):
         self.model.policy.value_net.update(self.model.rollout_buffer.returns)
 
 
+# -- controllers on a de-synchronised batch ---------------------------------------------------------
+class AtEachStep:
+    """Calls a controller on the VecEnv's batch whose engagements are at different steps.
+
+    The VecEnv resets each engagement when it ends (in P0 at the HVU's loss), so its engagements
+    drift apart in time; a time-indexed controller (a plan tracker, the DAgger student residual on a
+    plan, whose plan features are at one time) is written for one evaluation batch at one step and
+    refuses such a state (ValueError "...same step..."). Once it has refused, every call on a
+    de-synchronised state is made once per distinct step, on the whole state with its ``step``
+    replaced by that step (so the controller's shapes and per-engagement state stay the batch's),
+    keeping the rows of the engagements at that step. A controller that does not depend on the
+    step (greedy pursuit) is called once, as before.
+    """
+
+    def __init__(self, ctrl) -> None:
+        self.ctrl = ctrl
+        self.grouped = False
+
+    def reset(self, sim) -> None:
+        if hasattr(self.ctrl, "reset"):
+            self.ctrl.reset(sim)
+
+    def __call__(self, state) -> torch.Tensor:
+        import dataclasses
+
+        steps = state.step
+        if not bool((steps != steps[0]).any()):
+            return self.ctrl(state)
+        if not self.grouped:
+            try:
+                return self.ctrl(state)
+            except ValueError as exc:
+                if "same step" not in str(exc):
+                    raise
+                self.grouped = True
+        out = None
+        for k in torch.unique(steps).tolist():
+            rows = steps == k
+            u = self.ctrl(dataclasses.replace(state, step=torch.full_like(steps, k)))
+            out = torch.zeros_like(u) if out is None else out
+            out[rows] = u[rows]
+        return out
+
+
 class TeacherLabels(VecEnvWrapper):
     """Records a teacher's action (in the policy's units: the residual base subtracted) for every slot
     at every decision, for :class:`AnchorPenalty`. Wraps the raw VecEnv (below the residual wrapper)."""
@@ -302,7 +346,7 @@ class TeacherLabels(VecEnvWrapper):
         from agents import resolve_controller
 
         self.sim = venv.simulator
-        self.teacher = resolve_controller(teacher, self.sim.scenario)
+        self.teacher = AtEachStep(resolve_controller(teacher, self.sim.scenario))
         self.residual = residual
         self._u_max = self.sim.scenario.defender_max_accel
         self.labels: list[np.ndarray] = []
@@ -413,11 +457,12 @@ class ResidualVecEnv(VecEnvWrapper):
 
         self.raw = venv
         self.sim = venv.simulator
-        self.base = resolve_controller(base, self.sim.scenario)
+        self.base = AtEachStep(resolve_controller(base, self.sim.scenario))
         self._u_max = self.sim.scenario.defender_max_accel
 
     def base_actions(self):
-        u = self.base(self.sim.state) / self._u_max
+        with torch.no_grad():
+            u = self.base(self.sim.state) / self._u_max
         return u.reshape(self.num_envs, -1).to(torch.float32).numpy()
 
     def reset(self):
@@ -532,7 +577,7 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
             residual = raw
         raw = raw.venv
     sim = raw.simulator
-    expert = resolve_controller(p.controller, sim.scenario)
+    expert = AtEachStep(resolve_controller(p.controller, sim.scenario))
     u_max = sim.scenario.defender_max_accel
     obs = venv.reset()
     if hasattr(expert, "reset"):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -143,6 +144,37 @@ def test_behaviour_cloning_warm_start_imitates_the_heuristic(tmp_path):
     assert res["timesteps"] == TINY["total_timesteps"]
 
 
+def test_pretrain_and_teacher_labels_take_a_torch_module_expert(monkeypatch):
+    """A trained expert (the DAgger student, a torch module) returns actions that carry a graph:
+    cloning it and labelling with it must not fail on them (it did: numpy() on a tensor that requires grad)."""
+    import agents
+    from train.trainers.sb3 import TeacherLabels, _find, _make_env, build_model, pretrain
+
+    class Module(torch.nn.Module):  # greedy pursuit through a parameter: its output requires grad
+        def __init__(self, scenario):
+            super().__init__()
+            self.g, self.w = real("greedy", scenario), torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, state):
+            return self.g(state) * self.w
+
+    real = agents.resolve_controller
+    monkeypatch.setattr(agents, "resolve_controller",
+                        lambda spec, sc=None: Module(sc) if spec == "student" else real(spec, sc))
+    cfg = load_train_config({**TINY, "pretrain": {"controller": "student", "decisions": 4, "epochs": 2},
+                             "anchor": {"controller": "student"}})
+    venv = _make_env(cfg)
+    try:
+        model = build_model(cfg, venv, None)
+        info = pretrain(model, venv, cfg)
+        assert info["samples"] > 0 and info["final_mse"] < info["initial_mse"]
+        lab = _find(venv, TeacherLabels).label()
+        assert lab.shape[0] == venv.num_envs
+        assert not np.isnan(lab).any()
+    finally:
+        venv.close()
+
+
 def test_residual_policy_adds_the_heuristic_action():
     import numpy as np
     from gymnasium import spaces
@@ -208,3 +240,37 @@ def test_untrained_residual_policy_is_exactly_its_base(algo):
         assert np.abs(plain.predict(obs, deterministic=True)[0]).max() > 0  # SB3's own init, without a residual
     finally:
         venv.close()
+
+
+def test_at_each_step_calls_a_time_indexed_controller_per_step():
+    """The VecEnv's engagements drift apart in time (P0 resets); a controller that refuses such a
+    batch (a plan tracker) is called once per step, each engagement getting its own step's action;
+    one that does not refuse is called once."""
+    import dataclasses
+
+    from train.trainers.sb3 import AtEachStep
+
+    class TimeIndexed:
+        calls = 0
+
+        def __call__(self, state):
+            TimeIndexed.calls += 1
+            if bool((state.step != state.step[0]).any()):
+                raise ValueError("every engagement must be at the same step")
+            return state.defender_pos * 0 + state.step[:, None, None].to(state.defender_pos.dtype)
+
+    from swarm_env.sim.state import SimState
+
+    base = SimState(**{f.name: torch.zeros(3, 2, 3) if f.name == "defender_pos" else torch.zeros(3, dtype=torch.int64)
+                       for f in dataclasses.fields(SimState)})
+    state = dataclasses.replace(base, step=torch.tensor([10, 0, 10]))
+    ctrl = AtEachStep(TimeIndexed())
+    u = ctrl(state)
+    assert u[:, 0, 0].tolist() == [10.0, 0.0, 10.0] and ctrl.grouped
+    TimeIndexed.calls = 0
+    ctrl(state)
+    assert TimeIndexed.calls == 2  # once per distinct step, no failed try after the first refusal
+    with pytest.raises(ValueError, match="bad input"):
+        AtEachStep(lambda s: (_ for _ in ()).throw(ValueError("bad input")))(state)
+    plain = AtEachStep(lambda s: s.defender_pos + 1)
+    assert torch.equal(plain(state), base.defender_pos + 1) and not plain.grouped

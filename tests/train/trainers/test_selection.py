@@ -11,7 +11,13 @@ import torch
 from swarm_env.sim.rng import HELDOUT_LAYOUT_BASE, training_layout_seeds
 from train.config import load_train_config
 from train.trainers import train
-from train.trainers.selection import Candidates, candidate_controller, choose, paired_difference, validation_layout_seeds
+from train.trainers.selection import (
+    Candidates,
+    candidate_controller,
+    choose,
+    paired_difference,
+    validation_layout_seeds,
+)
 
 
 def test_paired_difference_interval():
