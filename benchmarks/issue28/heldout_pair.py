@@ -46,7 +46,8 @@ def main() -> None:
     ap.add_argument("runs", nargs="*", help="`swarm train` run folders")
     ap.add_argument("--with", dest="extra", action="append", default=[],
                     help="another controller spec (run folder, plan:PATH, mpc:PATH, a name); repeatable")
-    ap.add_argument("--ref", default=None, help="a second reference row (its name as printed, or a --with spec)")
+    ap.add_argument("--ref", action="append", default=[],
+                    help="another reference row (its name as printed, or a --with spec); repeatable")
     ap.add_argument("--scenario", default=None, help="the scenario when no run folder is given")
     ap.add_argument("--layouts", type=int, default=20)
     ap.add_argument("--runs", dest="n_runs", type=int, default=50)
@@ -55,6 +56,9 @@ def main() -> None:
     ap.add_argument("--candidates", default="", help="model-selection candidates: 'all' or comma-separated steps")
     ap.add_argument("--no-greedy", action="store_true", help="leave the greedy row out (differences to --ref only)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--rows-from", action="append", default=[],
+                    help="an earlier --out file of the same layouts, runs and seed: its rows join these (the same "
+                         "draws: every row is one evaluate_controller call with the same seed); repeatable")
     a = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -80,17 +84,29 @@ def main() -> None:
     first = next(iter(cfgs.values()), None)
     sc = load_scenario(a.scenario or first.scenario, **({} if a.scenario else first.scenario_overrides))
     layouts = heldout_layout_seeds(a.layouts)
+    import hashlib
+
+    def digest(p: Path) -> str:
+        return hashlib.sha256(p.read_bytes()).hexdigest()
+
+    files: dict[str, str] = {}  # row -> sha256 of its policy file (rows of identical files are evaluated once)
     ctrls = {} if a.no_greedy else {"greedy": resolve_controller("greedy", sc)}
     for spec in a.extra:
         ctrls[spec] = resolve_controller(spec, sc)
     for run, cfg in cfgs.items():
         tag = run.name
-        if (run / "policy.pt").exists():
-            ctrls[f"{tag} final"] = resolve_controller(str(run / "policy.pt"), sc)
-        if (run / "best_policy.pt").exists():
-            ctrls[f"{tag} loads (best_policy.pt)"] = resolve_controller(str(run / "best_policy.pt"), sc)
+        finished = (run / "results.json").exists()
+        if not finished:  # best_policy.pt is only the best-so-far of a run still training
+            print(f"{run}: still training (no results.json): its candidates and checkpoints only")
         for n in _wanted(a.candidates, Candidates(run).steps(), "candidates"):
             ctrls[f"{tag} candidate {n}"] = candidate_controller(run, cfg, n)
+            files[f"{tag} candidate {n}"] = digest(Candidates(run).path(n))
+        if finished and (run / "policy.pt").exists():
+            ctrls[f"{tag} final"] = resolve_controller(str(run / "policy.pt"), sc)
+            files[f"{tag} final"] = digest(run / "policy.pt")
+        if finished and (run / "best_policy.pt").exists():
+            ctrls[f"{tag} loads (best_policy.pt)"] = resolve_controller(str(run / "best_policy.pt"), sc)
+            files[f"{tag} loads (best_policy.pt)"] = digest(run / "best_policy.pt")
         states = {int(p.name.split("_")[1]): p for p in sorted((run / "checkpoints").glob("ckpt_*_state.pt"))}
         want = _wanted(a.ckpt, sorted(states), "ckpt")
         if want:
@@ -104,14 +120,35 @@ def main() -> None:
                 _load_state(model, states[n])
                 ctrls[f"{tag} checkpoint {n}"] = PolicyController.from_model(cfg, model.policy, None, name=f"ckpt {n}")
     refs = [] if a.no_greedy else ["greedy"]
-    if a.ref is not None:
-        if a.ref not in ctrls:
-            raise SystemExit(f"--ref {a.ref!r}: not a row (rows: {list(ctrls)})")
-        refs.append(a.ref)
+    known = set(ctrls)
+    for f in a.rows_from:
+        known |= set(json.loads(Path(f).read_text())["by_layout"])
+    for ref in a.ref:
+        if ref not in known:
+            raise SystemExit(f"--ref {ref!r}: not a row (rows: {sorted(known)})")
+        if ref not in refs:
+            refs.append(ref)
     if not refs:
         raise SystemExit("--no-greedy needs --ref ROW")
     rows, by = [], {}
+    for f in a.rows_from:
+        old = json.loads(Path(f).read_text())
+        if (old["layouts"], old["runs"], old["seed"]) != (layouts, a.n_runs, a.seed):
+            raise SystemExit(f"--rows-from {f}: other draws (layouts/runs/seed differ); rerun with the same "
+                             "--layouts, --runs and --seed")
+        for r in old["rows"]:
+            if r["controller"] not in by:
+                by[r["controller"]] = np.asarray(old["by_layout"][r["controller"]])
+                rows.append({k: v for k, v in r.items() if k != "minus"})
     for name, c in ctrls.items():
+        if name in by:  # an earlier file's row (greedy, say): the same draws, not evaluated again
+            continue
+        same = next((n for n, f in files.items() if n in by and f == files.get(name)), None) if name in files else None
+        if same is not None:  # the same policy file as a row already evaluated (best_policy.pt = a candidate)
+            by[name] = by[same]
+            rows.append({**next(r for r in rows if r["controller"] == same), "controller": name, "same_file_as": same})
+            print(f"  {name}: the same file as {same!r} (not evaluated again)", flush=True)
+            continue
         t0 = time.perf_counter()
         res = evaluate_controller(c, sc, mode="P0", runs=a.n_runs, seed=a.seed, layout_seed=0, attacker_layouts=layouts)
         by[name] = np.asarray(res["hvu_survival_by_layout"])
