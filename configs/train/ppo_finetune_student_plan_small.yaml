@@ -2,6 +2,10 @@
 # runs/opt_small_early): behaviour cloning then copies only the student's correction to the plan, not
 # the plan itself (the SB3 observation has no plan features, so a policy that is not residual on the plan
 # must rebuild the plan from the observation). Everything else as ppo_finetune_student_small.
+# Measured (docs/learning.md): cloning action MSE 0.167 -> 0.0086, but the timestep-0 evaluation of the
+# cloned residual is 0.010 [0.002, 0.054] (100 P0 runs, layout 0) against 0.820 for the non-residual clone;
+# not explained (a suspect: the plan tracker held for each 0.5 s decision by the VecEnv, where the student
+# applies it every physics step); the run was stopped there. Do not use it as a recipe.
 # PPO fine-tuning from the DAgger student (issue 28 item 3), in P0 with the dense unbiased reward.
 # The student first: `swarm optimize --scenario small_20v5 --mode P2 --order 12 --iters 20 --out
 # runs/opt_small_early`, then `swarm train --config dagger_mpc_early_small --out runs/dagger_mpc_early_small`.

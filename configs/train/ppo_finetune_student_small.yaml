@@ -6,6 +6,9 @@
 # row), and fine-tuned by PPO with a BC penalty to the student that decays to 0 over 400 k timesteps
 # (anchor:); the run folder loads the final policy unless an earlier one (timestep 0 included) is
 # better on paired validation draws (select:).
+# Measured (docs/learning.md, 2e5 timesteps, seed 0): the clone is level with the student on 20 held-out
+# layouts x 50 (0.887 vs 0.918, -0.031 [-0.067, +0.005]); PPO at these settings then collapses it to 0.000
+# by 1e5 timesteps; model selection keeps timestep 0.
 name: ppo_finetune_student_small
 scenario: small_20v5
 layout: shared
