@@ -82,7 +82,7 @@ class PretrainSection(Strict):
 class AnchorSection(Strict):
     """A decaying behaviour-cloning penalty to a teacher during PPO (fine-tuning from a distilled
     student without forgetting it at once): after each PPO update, ``epochs`` passes of Adam at the
-    policy's learning rate on ``coef(t) * MSE(actor mean, teacher action)`` over the states of the
+    policy's learning rate times ``coef(t)`` on ``MSE(actor mean, teacher action)`` over the states of the
     last rollout, the teacher (any controller spec, e.g. a ``swarm train`` run folder of the DAgger
     student) labelling each decision as the rollout is collected; ``coef`` decays linearly from
     ``coef`` to 0 over ``decay_timesteps`` (:class:`train.trainers.sb3.AnchorPenalty`)."""

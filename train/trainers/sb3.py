@@ -373,8 +373,10 @@ class TeacherLabels(VecEnvWrapper):
 
 class AnchorPenalty(BaseCallback):
     """The decaying BC penalty of ``anchor:`` (:class:`train.config.AnchorSection`): after each PPO
-    update (at the start of the next rollout) ``epochs`` passes of ``coef(t) * MSE(actor mean,
-    teacher label)`` over the last rollout's living slots. Logs ``anchor/coef`` and ``anchor/mse``."""
+    update (at the start of the next rollout) ``epochs`` passes of Adam on ``MSE(actor mean, teacher
+    label)`` over the last rollout's living slots, at the learning rate times ``coef(t)`` (Adam's step
+    is invariant to the scale of the loss: a coefficient on the loss would change nothing, so it
+    scales the step). Logs ``anchor/coef`` and ``anchor/mse``."""
 
     def __init__(self, cfg: TrainConfig, labels: TeacherLabels) -> None:
         super().__init__()
@@ -411,13 +413,17 @@ class AnchorPenalty(BaseCallback):
         if self._opt is None:
             params = [p for p in pol.parameters() if p.requires_grad]
             self._opt = torch.optim.Adam(params, lr=float(self.model.lr_schedule(1.0)))
+        # Adam's step does not depend on the scale of the loss (c * MSE moves the weights as MSE does),
+        # so the coefficient scales the anchor's step size: lr * c(t), decaying with c
+        for group in self._opt.param_groups:
+            group["lr"] = float(self.model.lr_schedule(1.0)) * c
         g = torch.Generator().manual_seed(self.cfg.seed + int(self.model.num_timesteps))
         bs = self.cfg.anchor.batch_size
         for _ in range(self.cfg.anchor.epochs):
             perm = torch.randperm(len(x), generator=g)
             for i in range(0, len(x), bs):
                 idx = perm[i : i + bs]
-                loss = c * torch.nn.functional.mse_loss(_actor_actions(self.model, x[idx]), y[idx])
+                loss = torch.nn.functional.mse_loss(_actor_actions(self.model, x[idx]), y[idx])
                 self._opt.zero_grad()
                 loss.backward()
                 self._opt.step()
