@@ -77,6 +77,9 @@ class PretrainSection(Strict):
     epochs: PosInt = 20
     batch_size: PosInt = 1024
     lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
+    # PPO only: after cloning, PPO updates of the critic alone (actor and log_std frozen) for this many
+    # timesteps, so the first actor update sees advantages of a trained critic; the run's count starts after
+    critic_timesteps: NonNegInt = 0
 
 
 class AnchorSection(Strict):

@@ -631,6 +631,35 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
     return {"samples": len(x), "initial_mse": initial, "final_mse": mse()}
 
 
+def warm_critic(model, venv, cfg: TrainConfig) -> dict[str, Any]:
+    """``pretrain.critic_timesteps`` of PPO with the actor (its network, action head and log_std)
+    frozen: only the critic learns, on rollouts of the cloned policy. Returns the last update's
+    explained variance and value loss; the timestep count is reset afterwards."""
+    pol = model.policy
+    actor = [*pol.mlp_extractor.policy_net.parameters(), *pol.action_net.parameters()]
+    if isinstance(getattr(pol, "log_std", None), torch.nn.Parameter):
+        actor.append(pol.log_std)
+    before = [p.detach().clone() for p in actor]
+    for p in actor:
+        p.requires_grad_(False)
+    try:
+        cbs = [ValueNormUpdate()] if cfg.policy.value_norm else []
+        model.learn(total_timesteps=cfg.pretrain.critic_timesteps, callback=CallbackList(cbs), tb_log_name="critic_warmup")
+    finally:
+        for p in actor:
+            p.requires_grad_(True)
+    if not all(torch.equal(a, b) for a, b in zip(before, actor)):
+        raise RuntimeError("critic warm-up changed the actor")
+    labels = _find(venv, TeacherLabels)
+    if labels is not None:
+        labels.labels.clear()
+    vals = model.logger.name_to_value
+    out = {"critic_timesteps": int(model.num_timesteps), "explained_variance": float(vals.get("train/explained_variance", float("nan"))),
+           "value_loss": float(vals.get("train/value_loss", float("nan")))}
+    model.num_timesteps, model._n_updates = 0, 0
+    return out
+
+
 def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
     """Train per ``cfg`` (an SB3 algorithm) into the (locked) run folder ``run``; see the module docstring."""
     ckpt, resumed_at, done = open_run(cfg, run, resume, argv, cfg.total_timesteps)
@@ -652,6 +681,12 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
             start = 0
             if cfg.pretrain is not None:
                 info = pretrain(model, venv, cfg)
+                if cfg.pretrain.critic_timesteps:
+                    if cfg.algo != "ppo":
+                        raise ValueError("pretrain.critic_timesteps: PPO only (set it to 0 for "
+                                         f"algo: {cfg.algo})")
+                    info["critic_warmup"] = warm_critic(model, venv, cfg)
+                    print(f"critic warm-up: {info['critic_warmup']}")
                 write_json(run / "pretrain.json", info)
                 print(f"behaviour cloning from {cfg.pretrain.controller!r}: {info['samples']} samples, "
                       f"action MSE {info['initial_mse']:.4f} -> {info['final_mse']:.4f}")

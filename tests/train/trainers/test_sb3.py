@@ -274,3 +274,27 @@ def test_at_each_step_calls_a_time_indexed_controller_per_step():
         AtEachStep(lambda s: (_ for _ in ()).throw(ValueError("bad input")))(state)
     plain = AtEachStep(lambda s: s.defender_pos + 1)
     assert torch.equal(plain(state), base.defender_pos + 1) and not plain.grouped
+
+
+def test_critic_warm_up_trains_the_critic_only(tmp_path):
+    """pretrain.critic_timesteps: PPO updates with the actor frozen: the actor's weights (and so the
+    cloned policy) are bit-identical afterwards, the critic's moved, and the run's count starts at 0."""
+    from train.trainers.sb3 import _make_env, build_model, pretrain, warm_critic
+
+    cfg = load_train_config({**TINY, "policy": {"critic": "central", "value_norm": True},
+                             "pretrain": {"controller": "greedy", "decisions": 4, "epochs": 2, "critic_timesteps": 160}})
+    venv = _make_env(cfg)
+    try:
+        model = build_model(cfg, venv, None)
+        pretrain(model, venv, cfg)
+        pol = model.policy
+        actor = [p.detach().clone() for p in [*pol.mlp_extractor.policy_net.parameters(), *pol.action_net.parameters(), pol.log_std]]
+        critic = [p.detach().clone() for p in pol.mlp_extractor.value_net.parameters()]
+        info = warm_critic(model, venv, cfg)
+        after = [*pol.mlp_extractor.policy_net.parameters(), *pol.action_net.parameters(), pol.log_std]
+        assert all(torch.equal(a, b) for a, b in zip(actor, after))
+        assert any(not torch.equal(a, b) for a, b in zip(critic, pol.mlp_extractor.value_net.parameters()))
+        assert info["critic_timesteps"] >= 160 and model.num_timesteps == 0
+        assert all(p.requires_grad for p in after)
+    finally:
+        venv.close()
