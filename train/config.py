@@ -77,12 +77,15 @@ class PretrainSection(Strict):
     epochs: PosInt = 20
     batch_size: PosInt = 1024
     lr: Annotated[float, BeforeValidator(_num), Field(gt=0)] = 1e-3
+    # PPO only: after cloning, PPO updates of the critic alone (actor and log_std frozen) for this many
+    # timesteps, so the first actor update sees advantages of a trained critic; the run's count starts after
+    critic_timesteps: NonNegInt = 0
 
 
 class AnchorSection(Strict):
     """A decaying behaviour-cloning penalty to a teacher during PPO (fine-tuning from a distilled
     student without forgetting it at once): after each PPO update, ``epochs`` passes of Adam at the
-    policy's learning rate on ``coef(t) * MSE(actor mean, teacher action)`` over the states of the
+    policy's learning rate times ``coef(t)`` on ``MSE(actor mean, teacher action)`` over the states of the
     last rollout, the teacher (any controller spec, e.g. a ``swarm train`` run folder of the DAgger
     student) labelling each decision as the rollout is collected; ``coef`` decays linearly from
     ``coef`` to 0 over ``decay_timesteps`` (:class:`train.trainers.sb3.AnchorPenalty`)."""

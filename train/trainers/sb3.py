@@ -73,9 +73,9 @@ from ..runs import (
     torch_bytes,
     write_json,
 )
-from .selection import Candidates, copy_candidate, select_policy
+from .selection import Candidates, candidate_controller, copy_candidate, select_policy
 
-__all__ = ["AnchorPenalty", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
+__all__ = ["AnchorPenalty", "AtEachStep", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
 
 
 # -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
@@ -136,14 +136,8 @@ def save_candidate(model, venv: VecNormalize | None, run: Path, n: int) -> None:
 
 def _select(cfg: TrainConfig, run: Path) -> dict[str, Any]:
     """:func:`train.trainers.selection.select_policy` over the run's SB3 candidates."""
-    cands = Candidates(run)
     scenario = load_scenario(cfg.scenario, **cfg.scenario_overrides)
-
-    def controller(n: int) -> PolicyController:
-        norm = cands.path(n, "vecnormalize.npz")
-        return PolicyController.from_files(cfg, cands.path(n), norm if norm.exists() else None, name=f"step {n}")
-
-    return select_policy(run, cfg, scenario, controller,
+    return select_policy(run, cfg, scenario, lambda n: candidate_controller(run, cfg, n),
                          lambda n: copy_candidate(run, n, ("policy.pt", "vecnormalize.npz", "model.zip")))
 
 
@@ -299,6 +293,50 @@ class ValueNormUpdate(BaseCallback):
         self.model.policy.value_net.update(self.model.rollout_buffer.returns)
 
 
+# -- controllers on a de-synchronised batch ---------------------------------------------------------
+class AtEachStep:
+    """Calls a controller on the VecEnv's batch whose engagements are at different steps.
+
+    The VecEnv resets each engagement when it ends (in P0 at the HVU's loss), so its engagements
+    drift apart in time; a time-indexed controller (a plan tracker, the DAgger student residual on a
+    plan, whose plan features are at one time) is written for one evaluation batch at one step and
+    refuses such a state (ValueError "...same step..."). Once it has refused, every call on a
+    de-synchronised state is made once per distinct step, on the whole state with its ``step``
+    replaced by that step (so the controller's shapes and per-engagement state stay the batch's),
+    keeping the rows of the engagements at that step. A controller that does not depend on the
+    step (greedy pursuit) is called once, as before.
+    """
+
+    def __init__(self, ctrl) -> None:
+        self.ctrl = ctrl
+        self.grouped = False
+
+    def reset(self, sim) -> None:
+        if hasattr(self.ctrl, "reset"):
+            self.ctrl.reset(sim)
+
+    def __call__(self, state) -> torch.Tensor:
+        import dataclasses
+
+        steps = state.step
+        if not bool((steps != steps[0]).any()):
+            return self.ctrl(state)
+        if not self.grouped:
+            try:
+                return self.ctrl(state)
+            except ValueError as exc:
+                if "same step" not in str(exc):
+                    raise
+                self.grouped = True
+        out = None
+        for k in torch.unique(steps).tolist():
+            rows = steps == k
+            u = self.ctrl(dataclasses.replace(state, step=torch.full_like(steps, k)))
+            out = torch.zeros_like(u) if out is None else out
+            out[rows] = u[rows]
+        return out
+
+
 class TeacherLabels(VecEnvWrapper):
     """Records a teacher's action (in the policy's units: the residual base subtracted) for every slot
     at every decision, for :class:`AnchorPenalty`. Wraps the raw VecEnv (below the residual wrapper)."""
@@ -308,13 +346,14 @@ class TeacherLabels(VecEnvWrapper):
         from agents import resolve_controller
 
         self.sim = venv.simulator
-        self.teacher = resolve_controller(teacher, self.sim.scenario)
+        self.teacher = AtEachStep(resolve_controller(teacher, self.sim.scenario))
         self.residual = residual
         self._u_max = self.sim.scenario.defender_max_accel
         self.labels: list[np.ndarray] = []
 
     def label(self) -> np.ndarray:
-        a = (self.teacher(self.sim.state) / self._u_max).clamp(-1, 1).to(torch.float32)
+        with torch.no_grad():  # a trained teacher (the DAgger student) is a torch module
+            a = (self.teacher(self.sim.state) / self._u_max).clamp(-1, 1).to(torch.float32)
         act = a.reshape(self.num_envs, -1).numpy()
         return act - self.residual.base_actions() if self.residual is not None else act
 
@@ -334,8 +373,10 @@ class TeacherLabels(VecEnvWrapper):
 
 class AnchorPenalty(BaseCallback):
     """The decaying BC penalty of ``anchor:`` (:class:`train.config.AnchorSection`): after each PPO
-    update (at the start of the next rollout) ``epochs`` passes of ``coef(t) * MSE(actor mean,
-    teacher label)`` over the last rollout's living slots. Logs ``anchor/coef`` and ``anchor/mse``."""
+    update (at the start of the next rollout) ``epochs`` passes of Adam on ``MSE(actor mean, teacher
+    label)`` over the last rollout's living slots, at the learning rate times ``coef(t)`` (Adam's step
+    is invariant to the scale of the loss: a coefficient on the loss would change nothing, so it
+    scales the step). Logs ``anchor/coef`` and ``anchor/mse``."""
 
     def __init__(self, cfg: TrainConfig, labels: TeacherLabels) -> None:
         super().__init__()
@@ -372,13 +413,17 @@ class AnchorPenalty(BaseCallback):
         if self._opt is None:
             params = [p for p in pol.parameters() if p.requires_grad]
             self._opt = torch.optim.Adam(params, lr=float(self.model.lr_schedule(1.0)))
+        # Adam's step does not depend on the scale of the loss (c * MSE moves the weights as MSE does),
+        # so the coefficient scales the anchor's step size: lr * c(t), decaying with c
+        for group in self._opt.param_groups:
+            group["lr"] = float(self.model.lr_schedule(1.0)) * c
         g = torch.Generator().manual_seed(self.cfg.seed + int(self.model.num_timesteps))
         bs = self.cfg.anchor.batch_size
         for _ in range(self.cfg.anchor.epochs):
             perm = torch.randperm(len(x), generator=g)
             for i in range(0, len(x), bs):
                 idx = perm[i : i + bs]
-                loss = c * torch.nn.functional.mse_loss(_actor_actions(self.model, x[idx]), y[idx])
+                loss = torch.nn.functional.mse_loss(_actor_actions(self.model, x[idx]), y[idx])
                 self._opt.zero_grad()
                 loss.backward()
                 self._opt.step()
@@ -418,11 +463,12 @@ class ResidualVecEnv(VecEnvWrapper):
 
         self.raw = venv
         self.sim = venv.simulator
-        self.base = resolve_controller(base, self.sim.scenario)
+        self.base = AtEachStep(resolve_controller(base, self.sim.scenario))
         self._u_max = self.sim.scenario.defender_max_accel
 
     def base_actions(self):
-        u = self.base(self.sim.state) / self._u_max
+        with torch.no_grad():
+            u = self.base(self.sim.state) / self._u_max
         return u.reshape(self.num_envs, -1).to(torch.float32).numpy()
 
     def reset(self):
@@ -537,7 +583,7 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
             residual = raw
         raw = raw.venv
     sim = raw.simulator
-    expert = resolve_controller(p.controller, sim.scenario)
+    expert = AtEachStep(resolve_controller(p.controller, sim.scenario))
     u_max = sim.scenario.defender_max_accel
     obs = venv.reset()
     if hasattr(expert, "reset"):
@@ -545,7 +591,8 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
     xs, ys = [], []
     for _ in range(p.decisions):
         st = sim.state
-        a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
+        with torch.no_grad():  # a trained expert (the DAgger student) is a torch module
+            a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
         act = a.reshape(venv.num_envs, -1).numpy()
         if residual is not None:  # the policy's part of the expert's action
             act = act - residual.base_actions()
@@ -584,6 +631,35 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
     return {"samples": len(x), "initial_mse": initial, "final_mse": mse()}
 
 
+def warm_critic(model, venv, cfg: TrainConfig) -> dict[str, Any]:
+    """``pretrain.critic_timesteps`` of PPO with the actor (its network, action head and log_std)
+    frozen: only the critic learns, on rollouts of the cloned policy. Returns the last update's
+    explained variance and value loss; the timestep count is reset afterwards."""
+    pol = model.policy
+    actor = [*pol.mlp_extractor.policy_net.parameters(), *pol.action_net.parameters()]
+    if isinstance(getattr(pol, "log_std", None), torch.nn.Parameter):
+        actor.append(pol.log_std)
+    before = [p.detach().clone() for p in actor]
+    for p in actor:
+        p.requires_grad_(False)
+    try:
+        cbs = [ValueNormUpdate()] if cfg.policy.value_norm else []
+        model.learn(total_timesteps=cfg.pretrain.critic_timesteps, callback=CallbackList(cbs), tb_log_name="critic_warmup")
+    finally:
+        for p in actor:
+            p.requires_grad_(True)
+    if not all(torch.equal(a, b) for a, b in zip(before, actor)):
+        raise RuntimeError("critic warm-up changed the actor")
+    labels = _find(venv, TeacherLabels)
+    if labels is not None:
+        labels.labels.clear()
+    vals = model.logger.name_to_value
+    out = {"critic_timesteps": int(model.num_timesteps), "explained_variance": float(vals.get("train/explained_variance", float("nan"))),
+           "value_loss": float(vals.get("train/value_loss", float("nan")))}
+    model.num_timesteps, model._n_updates = 0, 0
+    return out
+
+
 def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool) -> dict[str, Any]:
     """Train per ``cfg`` (an SB3 algorithm) into the (locked) run folder ``run``; see the module docstring."""
     ckpt, resumed_at, done = open_run(cfg, run, resume, argv, cfg.total_timesteps)
@@ -605,6 +681,12 @@ def train_sb3(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None,
             start = 0
             if cfg.pretrain is not None:
                 info = pretrain(model, venv, cfg)
+                if cfg.pretrain.critic_timesteps:
+                    if cfg.algo != "ppo":
+                        raise ValueError("pretrain.critic_timesteps: PPO only (set it to 0 for "
+                                         f"algo: {cfg.algo})")
+                    info["critic_warmup"] = warm_critic(model, venv, cfg)
+                    print(f"critic warm-up: {info['critic_warmup']}")
                 write_json(run / "pretrain.json", info)
                 print(f"behaviour cloning from {cfg.pretrain.controller!r}: {info['samples']} samples, "
                       f"action MSE {info['initial_mse']:.4f} -> {info['final_mse']:.4f}")
