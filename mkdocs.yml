@@ -96,6 +96,7 @@ nav:
       - "Open-loop plans under P0": p0_plans.md
   - Training:
       - Training defenders: training.md
+      - Learning (SB3): learning.md
       - PPO in P2 (experiments): ppo_p2_drift.md
   - Closed loop: closed-loop.md
   - Comparisons and sweeps:

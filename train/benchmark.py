@@ -54,10 +54,12 @@ from swarm_env.sim.tasks import Task, TaskDraw, draw_seeds
 from .config import ConfigError, format_validation_error, read_config
 from .runs import atomic_write_text, make_run_dir, write_json
 
-__all__ = ["SuiteConfig", "build_open_loop_plan", "calibrate", "leaderboard", "load_suite", "run_benchmark"]
+__all__ = ["HEADLINE_END", "HEADLINE_START", "SuiteConfig", "build_open_loop_plan", "calibrate", "headline_markdown",
+           "leaderboard", "load_suite", "publish_headline", "run_benchmark"]
 
 FAMILIES = ("open_loop", "closed_loop", "learned")
 _OPEN_LOOP_OPTIONS = {"mode", "order", "iters", "lr", "lr_final", "objective", "w_attackers", "w_defenders"}
+_REPLAN_OPTIONS = {"replan_every", "iters", "lr", "lr_final", "window", "min_horizon", "omega", "max_batch"}
 
 
 class BenchController(BaseModel):
@@ -66,6 +68,9 @@ class BenchController(BaseModel):
     label: str
     spec: str | None = None
     open_loop: dict[str, Any] | None = None
+    # with open_loop: receding-horizon re-planning (agents.mpc.RecedingHorizonController keywords:
+    # replan_every, iters, window, ...) from the draw's open-loop plan: closed loop with the plan as its start
+    replan: dict[str, Any] | None = None
     family: Literal["open_loop", "closed_loop", "learned"] | None = None
     tasks: list[str] | None = None  # only these tasks (None: all)
 
@@ -76,12 +81,19 @@ class BenchController(BaseModel):
         if self.open_loop is not None and set(self.open_loop) - _OPEN_LOOP_OPTIONS:
             raise ValueError(f"controller {self.label!r}: open_loop takes {sorted(_OPEN_LOOP_OPTIONS)}, "
                              f"got {sorted(set(self.open_loop) - _OPEN_LOOP_OPTIONS)}")
+        if self.replan is not None and self.open_loop is None:
+            raise ValueError(f"controller {self.label!r}: replan re-plans from the per-draw plan: give open_loop too")
+        if self.replan is not None and set(self.replan) - _REPLAN_OPTIONS:
+            raise ValueError(f"controller {self.label!r}: replan takes {sorted(_REPLAN_OPTIONS)}, "
+                             f"got {sorted(set(self.replan) - _REPLAN_OPTIONS)}")
         return self
 
     @property
     def kind(self) -> str:
         if self.family is not None:
             return self.family
+        if self.replan is not None:
+            return "closed_loop"
         if self.open_loop is not None or self.spec == "stationary":
             return "open_loop"
         if self.spec in ("greedy", "screen") or (self.spec or "").split("?")[0].split(":")[0] in ("mpc", "plan"):
@@ -136,11 +148,14 @@ def _slug(label: str) -> str:
 
 
 # -- controllers per draw ---------------------------------------------------------------------------
-def build_open_loop_plan(draw: TaskDraw, runs: int, options: dict[str, Any], dtype) -> tuple[Any, dict[str, Any]]:
+def build_open_loop_plan(draw: TaskDraw, runs: int, options: dict[str, Any], dtype,
+                         replan: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
     """The per-draw open-loop Bernstein plan: from the draw's initial state (what an open-loop plan
     may use), the best heuristic guess then ``iters`` projected-Adam iterations of the one loop
     (:mod:`agents.optimizer`) in a deterministic mode; returns the controller for ``runs`` P0 runs
-    and its build info."""
+    and its build info. With ``replan`` (keywords of :class:`agents.mpc.RecedingHorizonController`)
+    the controller re-plans from that plan in the same mode (MPC started from the open-loop plan:
+    the same plan until the first re-plan, so its row against the plan's is the value of feedback)."""
     import numpy as np
     import torch
 
@@ -165,6 +180,14 @@ def build_open_loop_plan(draw: TaskDraw, runs: int, options: dict[str, Any], dty
     j0, _, info0 = obj.evaluate(x0)
     st = adam_iterations(obj, AdamState.start(x0, j0, info0), int(o["iters"]), float(o["lr"]), float(o["lr_final"]))
     cp = obj.control_points(st.best_x)  # (1, M, n + 1, 3)
+    if replan is not None:
+        from agents.bernstein import BernsteinTrajectory
+        from agents.mpc import RecedingHorizonController
+
+        plan = BernsteinTrajectory(torch.as_tensor(np.asarray(cp[0])), sc.t_final)
+        ctrl = RecedingHorizonController(plan=plan, mode=o["mode"], objective=o["objective"], **replan)
+        return ctrl, {"per_draw_build_s": time.perf_counter() - t0, "guess": labels, "iters": int(o["iters"]),
+                      "order": int(o["order"]), "plan_mode": o["mode"], "replan": dict(replan)}
     t = np.arange(sc.n_steps + 1) * sc.dt / sc.t_final
     grid = np.einsum("tj,lmjc->tlmc", basis(cp.shape[2] - 1, np.clip(t, 0, 1)), cp)
     grid = np.repeat(grid, runs, axis=1)
@@ -175,7 +198,7 @@ def build_open_loop_plan(draw: TaskDraw, runs: int, options: dict[str, Any], dty
 
 def _controller(entry: BenchController, draw: TaskDraw, runs: int, dtype, cache: dict[str, Any]) -> tuple[Any, dict]:
     if entry.open_loop is not None:
-        return build_open_loop_plan(draw, runs, entry.open_loop, dtype)
+        return build_open_loop_plan(draw, runs, entry.open_loop, dtype, entry.replan)
     from agents import resolve_controller
 
     if entry.spec == "stationary":
@@ -200,10 +223,15 @@ def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path
     from .evaluation import evaluate_controller, summary
 
     path = _result_path(out, draw.task, entry.label, draw)
-    ident = {"draw": draw.to_dict(), "scenario": draw.scenario.to_dict(), "controller": entry.model_dump(),
+    controller = entry.model_dump()
+    if controller.get("replan") is None:  # (results saved before the field existed stay valid)
+        controller.pop("replan", None)
+    ident = {"draw": draw.to_dict(), "scenario": draw.scenario.to_dict(), "controller": controller,
              "runs": cfg.runs, "seed": cfg.seed, "dtype": cfg.dtype}
     if path.exists():
         saved = json.loads(path.read_text())
+        if isinstance(saved.get("ident"), dict) and (saved["ident"].get("controller") or {}).get("replan", 0) is None:
+            saved["ident"]["controller"].pop("replan")
         if saved.get("ident") != json.loads(json.dumps(ident)):
             raise ConfigError(f"{path} holds a result for another draw or controller setting than the suite's: delete it "
                               "or use another --out")
@@ -324,6 +352,85 @@ def leaderboard_markdown(rows: list[dict[str, Any]], cfg: SuiteConfig, tasks: li
         lines.append(f"Best open-loop row in [0.2, 0.8]: {'yes' if sat else 'no'}.")
         lines.append("")
     return "\n".join(lines)
+
+
+# -- the README's headline: generated from a saved leaderboard, never copied by hand ----------------------
+HEADLINE_START = "<!-- headline-comparison:start"
+HEADLINE_END = "<!-- headline-comparison:end -->"
+_FAMILY_ORDER = {"closed_loop": 0, "learned": 1, "open_loop": 2}
+
+
+def headline_markdown(board: dict[str, Any], source: str, command: str) -> str:
+    """The headline table of a leaderboard (``board``: the content of a ``leaderboard.json``): one row
+    per controller, one column per task with its RB HVU survival [95 % interval over the draws] and
+    the paired difference to the task's best open-loop row; ``source`` (the JSON's path) and
+    ``command`` (what produced it) are named above the table. Pure: the same board gives the same text
+    (the test of the README re-renders it from ``source``)."""
+    rows = board["rows"]
+    suite = board["suite"]
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    cells = {(r["label"], r["task"]): r for r in rows}
+    fam = {r["label"]: r["family"] for r in rows}
+    labels = sorted(dict.fromkeys(r["label"] for r in rows), key=lambda lb: (_FAMILY_ORDER.get(fam[lb], 9), lb))
+
+    def iv(d: dict[str, float], fmt: str = ".3f") -> str:
+        return f"{d['mean']:{fmt}} [{d['lo']:{fmt}}, {d['hi']:{fmt}}]"
+
+    head = []
+    for t in tasks:
+        first = next(r for r in rows if r["task"] == t)
+        head.append(f"{t} ({len(first['draws'])} draws)")
+    lines = [f"Suite `{suite['name']}`, P0 HVU survival on **held-out draws** (Rao-Blackwellised, 95 % interval over "
+             f"the draws; {suite['runs']} runs per draw, seed {suite['seed']}); below it in each cell, the paired "
+             "difference to the task's best open-loop row (same draws and P0 numbers). Generated from "
+             f"[`{source}`]({source}) by `{command}`; do not edit by hand. Tasks, controllers, compute and "
+             "the calibration: [docs/leaderboard.md](docs/leaderboard.md).", "",
+             "| controller | family | " + " | ".join(head) + " |",
+             "|---|---|" + "---|" * len(tasks)]
+    for lb in labels:
+        out = []
+        for t in tasks:
+            r = cells.get((lb, t))
+            if r is None:
+                out.append("not run")
+                continue
+            d = r.get("paired_difference_to_best_open_loop")
+            diff = "" if d is None else ("<br>best open loop" if r["label"] == r.get("best_open_loop")
+                                         else f"<br>{iv(d, '+.3f')}")
+            out.append(iv(r["hvu_survival_rb"]) + diff)
+        lines.append(f"| {lb} | {fam[lb].replace('_', ' ')} | " + " | ".join(out) + " |")
+    sat = []
+    for t in tasks:
+        r = next(r for r in rows if r["task"] == t)
+        sat.append(f"{t} {'yes' if r['non_saturated'] else 'no'}")
+    lines += ["", "Best open-loop row inside [0.2, 0.8] (not saturated): " + ", ".join(sat) + "."]
+    if board.get("not_run"):
+        lines += ["", "Not run: " + "; ".join(board["not_run"]) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def publish_headline(readme: str | Path, board_json: str | Path, command: str) -> None:
+    """Replace the section of ``readme`` between the headline markers (:data:`HEADLINE_START` ...,
+    :data:`HEADLINE_END`) by :func:`headline_markdown` of ``board_json`` (a path relative to the
+    README's folder, written into the start marker so that the README names its own source)."""
+    readme = Path(readme)
+    text = readme.read_text()
+    start, end = text.find(HEADLINE_START), text.find(HEADLINE_END)
+    if start < 0 or end < start:
+        raise ValueError(f"{readme}: no headline section (a line starting {HEADLINE_START!r} and a later "
+                         f"{HEADLINE_END!r}); add the two markers where the table goes")
+    source = Path(board_json)
+    rel = source.resolve().relative_to(readme.resolve().parent).as_posix()
+    board = json.loads(source.read_text())
+    body = (f"{HEADLINE_START} source={rel} (generated: `swarm benchmark ... --headline README.md`) -->\n"
+            "## Headline comparison\n\n" + headline_markdown(board, rel, command))
+    atomic_write_text(readme, text[:start] + body + text[end:])
+
+
+def headline_source(readme_text: str) -> str | None:
+    """The leaderboard JSON a README's headline section names (``source=PATH`` in its start marker)."""
+    m = re.search(re.escape(HEADLINE_START) + r" source=(\S+)", readme_text)
+    return m.group(1) if m else None
 
 
 def plot_leaderboard(rows: list[dict[str, Any]], path: Path, title: str = "") -> None:

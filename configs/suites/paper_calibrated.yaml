@@ -1,11 +1,13 @@
-# The paper suite with the attackers' range sigma_a set from the open-loop calibration scan
-# (docs/leaderboard.md, "Calibration": one training draw, 8 P0 runs per value):
-#   paper_100v25 sigma_a 2.45 (open-loop 0.284 on training draw 1000), paper_50v50 sigma_a 3.25
-#   (0.474), swarm_240v40 sigma_a 2.4 (bracketed only: 1.0 at [1.8, 2.2], 0.000 at 2.6).
-# Held-out evaluation of this suite: see docs/leaderboard.md (what ran, what did not).
+# The paper suite with the attackers' range sigma_a calibrated so that the per-draw open-loop plan
+# (P2, 20 projected-Adam iterations at order 7) lies near 0.5 HVU survival on TRAINING draws
+# (docs/leaderboard.md, "The calibrated suite": 4 training draws x 8 P0 runs per value):
+#   paper_100v25 sigma_a 2.3 / 2.45 / 2.6 -> 0.844 / 0.442 / 0.019: 2.45
+#   paper_50v50  sigma_a 3.1 / 3.2 / 3.3  -> 0.675 / 0.521 / 0.204: 3.2
+#   swarm_240v40 sigma_a 2.2 / 2.4 / 2.5 / 2.6 -> 0.992 / 0.919 / 0.553 / 0.274: 2.5
+# The leaderboard of this suite on 10 held-out draws is the README's headline.
 name: paper_calibrated
 runs: 10
-draws: 3
+draws: 10
 seed: 0
 tasks:
   - name: small_20v5
@@ -39,7 +41,7 @@ tasks:
     elevation: [-10, 15]
     distance: [30, 40]
     spread: [8, 12]
-    params: {lambda_a: [0.045, 0.055], sigma_a: 3.25, sigma_d: 2.0, lambda_d: 0.02, k_leader: [4.5, 5.5]}
+    params: {lambda_a: [0.045, 0.055], sigma_a: 3.2, sigma_d: 2.0, lambda_d: 0.02, k_leader: [4.5, 5.5]}
     overrides: {dt: 0.1}
   - name: swarm_240v40
     note: a 240-attacker swarm against 40 defenders of the paper's 1.5 x range; lambda_d to calibrate
@@ -50,11 +52,12 @@ tasks:
     elevation: [-10, 15]
     distance: [30, 40]
     spread: [10, 14]
-    params: {lambda_a: [0.045, 0.055], sigma_a: 2.4, sigma_d: 3.0, lambda_d: 0.05, k_leader: [4.5, 5.5]}
+    params: {lambda_a: [0.045, 0.055], sigma_a: 2.5, sigma_d: 3.0, lambda_d: 0.05, k_leader: [4.5, 5.5]}
     overrides: {dt: 0.1}
 controllers:
   - {label: stationary, spec: stationary}
   - {label: greedy, spec: greedy}
   - {label: screen, spec: screen}
-  - {label: "open-loop Bernstein (P2)", open_loop: {mode: P2, iters: 5, order: 5}}
-  - {label: MPC, spec: "mpc", tasks: [small_20v5]}
+  - {label: "open-loop Bernstein (P2)", open_loop: {mode: P2, iters: 20, order: 7}}
+  - {label: MPC, spec: "mpc"}
+  - {label: "MPC from the per-draw plan", open_loop: {mode: P2, iters: 20, order: 7}, replan: {replan_every: 5.0, iters: 3}}

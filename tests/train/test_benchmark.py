@@ -97,3 +97,84 @@ def test_per_draw_open_loop_plan_row(tmp_path):
     rows = {r["label"]: r for r in run_benchmark(cfg, tmp_path, log=lambda *_: None)["rows"]}
     assert rows["plan"]["per_draw_build_s"] > 0 and rows["plan"]["family"] == "open_loop"
     assert rows["plan"]["best_open_loop"] in ("plan", "stationary")
+
+
+def test_mpc_from_the_per_draw_plan_is_closed_loop_and_starts_from_that_plan(tmp_path):
+    """replan: beside open_loop: the same per-draw plan, then re-planned after P0's losses; its row is
+    closed loop and its plan's build time is counted per draw."""
+    ol = {"iters": 1, "order": 3}
+    cfg = _suite(draws=1, runs=3, controllers=[{"label": "plan", "open_loop": ol},
+                                               {"label": "mpc from plan", "open_loop": ol,
+                                                "replan": {"replan_every": 0.5, "iters": 1, "min_horizon": 0.5}}])
+    rows = {r["label"]: r for r in run_benchmark(cfg, tmp_path, log=lambda *_: None)["rows"]}
+    m = rows["mpc from plan"]
+    assert m["family"] == "closed_loop" and m["per_draw_build_s"] > 0 and m["online_s_per_engagement"] > 0
+    assert m["best_open_loop"] == "plan" and "paired_difference_to_best_open_loop" in m
+    with pytest.raises(ConfigError, match="replan re-plans from the per-draw plan"):
+        _suite(controllers=[{"label": "x", "spec": "greedy", "replan": {"iters": 1}}])
+    with pytest.raises(ConfigError, match="replan takes"):
+        _suite(controllers=[{"label": "x", "open_loop": ol, "replan": {"iterz": 1}}])
+
+
+def _board():
+    def est(m, lo, hi):
+        return {"mean": m, "lo": lo, "hi": hi, "se": 0.1, "clusters": 2}
+
+    rows = [
+        {"task": "a", "label": "plan", "family": "open_loop", "draws": ["d1", "d2"], "hvu_survival_rb": est(0.4, 0.2, 0.6),
+         "paired_difference_to_best_open_loop": est(0.0, 0.0, 0.0), "best_open_loop": "plan", "non_saturated": True},
+        {"task": "a", "label": "mpc", "family": "closed_loop", "draws": ["d1", "d2"],
+         "hvu_survival_rb": est(0.61, 0.5, 0.72), "paired_difference_to_best_open_loop": est(0.21, 0.1, 0.32),
+         "best_open_loop": "plan", "non_saturated": True},
+        {"task": "b", "label": "plan", "family": "open_loop", "draws": ["d1"], "hvu_survival_rb": est(0.95, 0.9, 1.0),
+         "paired_difference_to_best_open_loop": est(0.0, 0.0, 0.0), "best_open_loop": "plan", "non_saturated": False},
+    ]
+    return {"suite": {"name": "s", "runs": 10, "seed": 0}, "rows": rows, "not_run": []}
+
+
+def test_headline_table_names_its_source_and_every_cell():
+    from train.benchmark import headline_markdown
+
+    md = headline_markdown(_board(), "docs/x.json", "swarm benchmark --suite s")
+    assert "[`docs/x.json`](docs/x.json)" in md and "`swarm benchmark --suite s`" in md
+    assert "| controller | family | a (2 draws) | b (1 draws) |" in md
+    lines = md.splitlines()
+    mpc = next(ln for ln in lines if ln.startswith("| mpc "))
+    assert "0.610 [0.500, 0.720]<br>+0.210 [+0.100, +0.320]" in mpc and mpc.endswith("| not run |")
+    assert "closed loop" in mpc and lines.index(mpc) < lines.index(next(ln for ln in lines if ln.startswith("| plan ")))
+    assert "a yes, b no" in md
+    assert headline_markdown(_board(), "docs/x.json", "swarm benchmark --suite s") == md  # pure
+
+
+def test_publish_headline_replaces_only_the_marked_section(tmp_path):
+    from train.benchmark import HEADLINE_END, HEADLINE_START, headline_source, publish_headline
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\nbefore\n\n{HEADLINE_START} (old) -->\nold table 0.123\n{HEADLINE_END}\n\nafter\n")
+    (tmp_path / "docs").mkdir()
+    src = tmp_path / "docs" / "board.json"
+    src.write_text(json.dumps(_board()))
+    publish_headline(readme, src, "swarm benchmark --suite s")
+    text = readme.read_text()
+    assert text.startswith("# title\n\nbefore\n\n") and text.endswith(f"{HEADLINE_END}\n\nafter\n")
+    assert "0.123" not in text and "0.610 [0.500, 0.720]" in text and headline_source(text) == "docs/board.json"
+    readme.write_text("no markers here\n")
+    with pytest.raises(ValueError, match="no headline section"):
+        publish_headline(readme, src, "x")
+    assert readme.read_text() == "no markers here\n"  # nothing lost
+
+
+def test_the_readme_headline_is_the_leaderboard_it_names():
+    """No copied numbers: the README's headline section is exactly what its source JSON renders to."""
+    from pathlib import Path
+
+    from train.benchmark import HEADLINE_END, HEADLINE_START, headline_markdown, headline_source
+
+    root = Path(__file__).resolve().parents[2]
+    text = (root / "README.md").read_text()
+    source = headline_source(text)
+    assert source is not None, "the README's headline section names no source (swarm benchmark --headline README.md)"
+    section = text[text.index(HEADLINE_START):text.index(HEADLINE_END)]
+    body = section.split("## Headline comparison\n\n", 1)[1]
+    cmd = body.split(" by `", 1)[1].split("`; do not edit", 1)[0]
+    assert body == headline_markdown(json.loads((root / source).read_text()), source, cmd)

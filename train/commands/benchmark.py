@@ -37,6 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only-saved", action="store_true", help="evaluate nothing: the leaderboard of the results saved "
                    "in --out (rows with a missing draw are listed as not run)")
     p.add_argument("--out", help="output folder (default runs/benchmark/SUITE); saved results are reused")
+    p.add_argument("--headline", metavar="README", default=None, help="also write the leaderboard's headline table "
+                   "into this file's marked section (<!-- headline-comparison:start ... --> to :end -->), with "
+                   "--headline-json the copy of leaderboard.json it is generated from (the maintainers' step: both "
+                   "are tracked files)")
+    p.add_argument("--headline-json", metavar="PATH", default=None, help="with --headline: where the leaderboard JSON "
+                   "the headline names as its source is copied (e.g. docs/leaderboard_headline.json)")
     add_threads(p)
     add_no_progress(p)
 
@@ -73,6 +79,29 @@ def run(args: argparse.Namespace) -> int:
     ps = parse_seed_list(args.param_seeds, "--param-seeds") if args.param_seeds else None
     ls = parse_seed_list(args.layout_seeds, "--layout-seeds") if args.layout_seeds else None
     args.on_interrupt = f"results so far are in {out / 'results'}; run the same command again to resume"
+    if (args.headline is None) != (args.headline_json is None):
+        raise ValueError("--headline and --headline-json go together (the README section and the JSON it names)")
     run_benchmark(cfg, out, tasks=args.tasks, controllers=args.controllers, param_seeds=ps, layout_seeds=ls, only_saved=args.only_saved)
     print(f"wrote {out / 'leaderboard.md'}, {out / 'leaderboard.json'} and {out / 'leaderboard.png'}")
+    if args.headline is not None:
+        import shutil
+        import sys
+
+        from ..benchmark import publish_headline
+
+        argv = sys.argv[1:]
+        keep, skip = [], False
+        for a in argv:  # the command as run, less the publishing flags
+            if skip:
+                skip = False
+                continue
+            if a in ("--headline", "--headline-json"):
+                skip = True
+                continue
+            if not a.startswith(("--headline=", "--headline-json=")):
+                keep.append(a)
+        Path(args.headline_json).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "leaderboard.json", args.headline_json)
+        publish_headline(args.headline, args.headline_json, " ".join(["swarm", *keep]))
+        print(f"wrote the headline of {args.headline} from {args.headline_json}")
     return 0
