@@ -61,3 +61,6 @@ controllers:
   - {label: "open-loop Bernstein (P2)", open_loop: {mode: P2, iters: 20, order: 7}}
   - {label: MPC, spec: "mpc"}
   - {label: "MPC from the per-draw plan", open_loop: {mode: P2, iters: 20, order: 7}, replan: {replan_every: 5.0, iters: 3}}
+  # the same without the 20 s window (each re-plan optimises the rest of the engagement): the test of
+  # the window as the cause of swarm_240v40's MPC-from-plan row falling below its plan
+  - {label: "MPC from the plan, full horizon", open_loop: {mode: P2, iters: 20, order: 7}, replan: {replan_every: 5.0, iters: 3, window: null}, tasks: [swarm_240v40]}
