@@ -155,3 +155,12 @@ static int run_parallel(void *jobs, size_t size, int n, job_fn fn) {
 #define ERFC_EXP erfc_exp_f64
 #define LOG1P log1p
 #include "_pairs_impl.h"
+#undef REAL
+#undef UINT
+#undef EXP_MASK
+#undef QUIET_BIT
+#undef SUF
+#undef SQRT
+#undef ERFC
+#undef ERFC_EXP
+#undef LOG1P

@@ -10,16 +10,6 @@
  * type). Plain C99, no Python or torch headers. */
 #include "_pairs.c"
 
-#undef REAL
-#undef UINT
-#undef EXP_MASK
-#undef QUIET_BIT
-#undef SUF
-#undef SQRT
-#undef ERFC
-#undef ERFC_EXP
-#undef LOG1P
-
 int swarm_step_abi(void) { return 1; }
 
 /* dims: B, N, M, n, ctrl kind (0: u held (B, M, 3), 1: u per step (n, B, M, 3), 2: prescribed
