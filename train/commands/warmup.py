@@ -76,12 +76,13 @@ def run(args: argparse.Namespace) -> int:
     from swarm_env.sim.kernels import native
 
     for prefix, what in (("pairs", "native pair kernel"), ("step", "native step")):  # once per machine
-        cached = native.find_built(prefix) is not None
+        path = native.find_built(prefix)
+        cached = path is not None
         if not cached:
             stderr_line(f"warmup: {what}: building (seconds) ...")
         t0 = time.perf_counter()
         try:
-            path = native.build(prefix)
+            path = path or native.build(prefix)
         except RuntimeError as exc:  # no compiler: the torch code runs (same results, slower)
             failed += 1
             print(f"{what}: FAILED: {exc}; the torch code runs instead", flush=True)

@@ -345,7 +345,8 @@ class NativeLibrary:
             if _POLICY["background"]:
                 b = self._builder
                 if b is None or b.owner != os.getpid():  # none yet (or a forked child's copy: its own)
-                    if find_built(self.prefix) is None:
+                    built = find_built(self.prefix)
+                    if built is None:
                         self._builder = _BackgroundBuild(self.prefix, self.what)
                         self.reason = "being built in the background"
                         return None
