@@ -215,6 +215,12 @@ def _result_path(out: Path, task: str, label: str, draw: TaskDraw) -> Path:
     return out / "results" / _slug(task) / _slug(label) / f"{draw.label}.json"
 
 
+def _controller_ident(controller: dict[str, Any]) -> dict[str, Any]:
+    """A controller's part of a result's identity: without ``replan`` when it has none (results
+    saved before the field existed, and those saved with ``replan: null``, name the same controller)."""
+    return {k: v for k, v in controller.items() if not (k == "replan" and v is None)}
+
+
 def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path, log=print) -> dict[str, Any]:
     """One (task, controller, draw): evaluate (or reuse the saved result) and save it."""
     import numpy as np
@@ -223,15 +229,12 @@ def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path
     from .evaluation import evaluate_controller, summary
 
     path = _result_path(out, draw.task, entry.label, draw)
-    controller = entry.model_dump()
-    if controller.get("replan") is None:  # (results saved before the field existed stay valid)
-        controller.pop("replan", None)
-    ident = {"draw": draw.to_dict(), "scenario": draw.scenario.to_dict(), "controller": controller,
+    ident = {"draw": draw.to_dict(), "scenario": draw.scenario.to_dict(), "controller": _controller_ident(entry.model_dump()),
              "runs": cfg.runs, "seed": cfg.seed, "dtype": cfg.dtype}
     if path.exists():
         saved = json.loads(path.read_text())
-        if isinstance(saved.get("ident"), dict) and (saved["ident"].get("controller") or {}).get("replan", 0) is None:
-            saved["ident"]["controller"].pop("replan")
+        if isinstance(saved.get("ident"), dict) and isinstance(saved["ident"].get("controller"), dict):
+            saved["ident"]["controller"] = _controller_ident(saved["ident"]["controller"])
         if saved.get("ident") != json.loads(json.dumps(ident)):
             raise ConfigError(f"{path} holds a result for another draw or controller setting than the suite's: delete it "
                               "or use another --out")
