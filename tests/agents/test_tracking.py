@@ -73,17 +73,23 @@ def test_tracker_refuses_a_plan_made_for_another_layout() -> None:
         PlanTracker(plan).reset(sim)
 
 
-def test_replan_is_continuous_batched_and_never_worse_in_the_model() -> None:
-    sc = load_scenario("small_20v5", mode="P0", **SHORT)
-    plan = _plan(sc)
-    ctrl = RecedingHorizonController(plan, replan_every=3.0, iters=2, lr=0.2)
-    sim = Simulator(sc, 4, seed=0, dtype=torch.float64)
+def _run_to_t3(ctrl, sc, batch: int):
+    """``batch`` engagements of layout 0 (float64) stepped by ``ctrl`` to t = 3 s, just before its
+    first re-plan; returns the state."""
+    sim = Simulator(sc, batch, seed=0, dtype=torch.float64)
     att, dfd = initial_layout(sc, 0, dtype=torch.float64)
     sim.reset(attacker_pos=att, defender_pos=dfd)
     ctrl.reset(sim)
     for _ in range(round(3.0 / sc.dt)):
         sim.step(ctrl(sim.state))
-    st = sim.state
+    return sim.state
+
+
+def test_replan_is_continuous_batched_and_never_worse_in_the_model() -> None:
+    sc = load_scenario("small_20v5", mode="P0", **SHORT)
+    plan = _plan(sc)
+    ctrl = RecedingHorizonController(plan, replan_every=3.0, iters=2, lr=0.2)
+    st = _run_to_t3(ctrl, sc, 4)
     u = ctrl(st)  # t = 3: the re-plan happens here, for all 4 engagements at once
     assert len(ctrl.stats) == 1 and ctrl.stats[0]["batch"] == 4 and u.shape == (4, 5, 3)
     assert ctrl.stats[0]["objective_after"] <= ctrl.stats[0]["objective_before"] + 1e-9
@@ -208,13 +214,7 @@ def test_replan_scores_the_warm_start_without_a_rollout_of_its_own(iters: int) -
     objective_before is the warm start's J (as a separate evaluation gives it)."""
     sc = load_scenario("small_20v5", mode="P0", **SHORT)
     ctrl = RecedingHorizonController(_plan(sc), replan_every=3.0, iters=iters, lr=0.2)
-    sim = Simulator(sc, 3, seed=0, dtype=torch.float64)
-    att, dfd = initial_layout(sc, 0, dtype=torch.float64)
-    sim.reset(attacker_pos=att, defender_pos=dfd)
-    ctrl.reset(sim)
-    for _ in range(round(3.0 / sc.dt)):
-        sim.step(ctrl(sim.state))
-    st = sim.state
+    st = _run_to_t3(ctrl, sc, 3)
     warm = ctrl.tracker.control_points.detach().double().numpy()
     ctrl(st)  # the re-plan at t = 3
     info = ctrl.stats[0]
