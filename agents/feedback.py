@@ -33,6 +33,8 @@ import torch
 from swarm_env import Scenario, SimState, Simulator
 from swarm_env.envs.observations import PLAN_FEATURES, ObservationSpec, defender_observations, plan_observations
 
+from .spec import DRAW_PLAN
+
 __all__ = ["APG_POLICY_FORMAT", "APGController", "FeedbackPolicy", "build_policy", "load_apg_policy", "save_apg_policy"]
 
 APG_POLICY_FORMAT = "swarm-engage apg policy v1"
@@ -68,7 +70,10 @@ class APGController:
         policy: the network (its ``obs_dim`` must match the observation built here).
         k_attackers, k_defenders, obs_clip: observation options (as the environments').
         action_repeat: physics steps per decision (None: a decision every 0.5 s).
-        residual: controller spec of the base (``plan:PATH``, ``greedy`` ...) or None.
+        residual: controller spec of the base (``plan:PATH``, ``greedy`` ...), ``"draw_plan"`` (the base
+            is each draw's own plan tracker, given by :meth:`set_base` before each reset), or None.
+        draw_plan: with ``residual="draw_plan"``, the recipe of the per-draw plan (``policy.draw_plan``),
+            kept for whoever builds the plans (``swarm benchmark``, the DAgger trainer).
         plan_lookahead: seconds ahead of the plan features (needs a base with ``targets(t)``, a
             plan tracker); None: no plan features.
         name: label in tables.
@@ -78,14 +83,18 @@ class APGController:
 
     def __init__(self, policy: FeedbackPolicy, k_attackers: int = 8, k_defenders: int = 4, obs_clip: float = 10.0,
                  action_repeat: int | None = None, residual: str | None = None, plan_lookahead: float | None = None,
-                 name: str = "apg") -> None:
+                 name: str = "apg", draw_plan: dict[str, Any] | None = None) -> None:
         if plan_lookahead is not None and not residual:
             raise ValueError("plan_lookahead needs a residual plan (residual='plan:PATH')")
+        if (residual == DRAW_PLAN) != (draw_plan is not None):
+            raise ValueError(f"residual={DRAW_PLAN!r} and draw_plan (the per-draw plan's recipe) go together")
         self.policy = policy
         self.k_attackers, self.k_defenders, self.obs_clip = k_attackers, k_defenders, obs_clip
         self.action_repeat = action_repeat
         self.residual, self.plan_lookahead = residual, plan_lookahead
         self.name = name
+        self.draw_plan = dict(draw_plan) if draw_plan is not None else None
+        self._given_base: Any = None  # residual="draw_plan": the draw's plan tracker (set_base)
         self.base: Any = None
         self.last_base: torch.Tensor | None = None  # the base's action at the last call
         self._spec: ObservationSpec | None = None
@@ -119,7 +128,16 @@ class APGController:
         if policy is None:
             policy = build_policy(cfg)
         return cls(policy, k_attackers=e.k_attackers, k_defenders=e.k_defenders, obs_clip=e.obs_clip,
-                   action_repeat=e.action_repeat, residual=pol.residual, plan_lookahead=pol.plan_lookahead, name=name)
+                   action_repeat=e.action_repeat, residual=pol.residual, plan_lookahead=pol.plan_lookahead, name=name,
+                   draw_plan=pol.draw_plan)
+
+    def set_base(self, base: Any) -> None:
+        """The base of a policy trained on a task's draws (``residual="draw_plan"``): the plan tracker of
+        the draw about to be rolled out (call before :meth:`reset`, for every draw)."""
+        if self.residual != DRAW_PLAN:
+            raise ValueError(f"policy {self.name!r} has residual {self.residual!r}: only a residual on the draw's "
+                             f"plan (residual: {DRAW_PLAN}) takes its base from set_base")
+        self._given_base = base
 
     # -- controller interface --------------------------------------------------------------------
     def reset(self, sim: Simulator) -> None:
@@ -129,7 +147,15 @@ class APGController:
         self._u_max, self._dt = float(sc.defender_max_accel), float(sim.dt)
         self._a = None
         self.base = None
-        if self.residual:
+        if self.residual == DRAW_PLAN:
+            if self._given_base is None:
+                raise ValueError(f"policy {self.name!r} is a residual on each draw's own open-loop plan (policy.residual: "
+                                 f"{DRAW_PLAN}): build the draw's plan and call set_base(PlanTracker(plan)) before "
+                                 "reset (swarm benchmark and the DAgger trainer do; a plain scenario has no such plan)")
+            self.base = self._given_base
+            if hasattr(self.base, "reset"):
+                self.base.reset(sim)
+        elif self.residual:
             from agents import resolve_controller
 
             self.base = resolve_controller(self.residual, sc)

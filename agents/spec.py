@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 
-__all__ = ["ALGOS", "SB3_ALGOS", "EnvSection", "NonNeg", "NonNegInt", "NormalizeSection", "PolicySection", "PolicySpec",
+__all__ = ["ALGOS", "DRAW_PLAN", "SB3_ALGOS", "EnvSection", "NonNeg", "NonNegInt", "NormalizeSection", "PolicySection", "PolicySpec",
            "PosInt", "Strict", "algo_class", "is_run_folder", "read_run_config", "to_int", "to_number"]
 
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
@@ -81,6 +81,10 @@ class EnvSection(Strict):
         return self
 
 
+#: ``policy.residual`` of a policy whose base is each draw's own open-loop plan
+DRAW_PLAN = "draw_plan"
+
+
 class PolicySection(Strict):
     """Network and action parametrisation.
 
@@ -90,6 +94,11 @@ class PolicySection(Strict):
     """
 
     residual: str | None = None
+    # residual: draw_plan (a policy trained on a task's draws, train.trainers.dagger): the base is each
+    # draw's own open-loop plan, optimised from the draw's initial state by this recipe (the keywords of
+    # train.benchmark.draw_plan_points: mode, order, iters, lr, lr_final, objective, ...) and tracked
+    # (agents.tracking.PlanTracker); whoever runs the policy builds the plan and calls set_base
+    draw_plan: dict[str, Any] | None = None
     net_arch: list[PosInt] = [128, 128]
     # seconds ahead of the plan features (swarm_env.envs.observations.plan_observations) appended to the
     # observation of a residual on a plan (residual: plan:PATH); None: no plan features
@@ -104,6 +113,14 @@ class PolicySection(Strict):
     critic: Literal["local", "central"] = "local"
     value_norm: bool = False
     value_norm_beta: Annotated[float, BeforeValidator(to_number), Field(ge=0, lt=1)] = 0.95
+
+    @model_validator(mode="after")
+    def _check_draw_plan(self) -> PolicySection:
+        if (self.residual == DRAW_PLAN) != (self.draw_plan is not None):
+            raise ValueError(f"policy.residual: {DRAW_PLAN} and policy.draw_plan go together (the per-draw plan's "
+                             f"recipe, e.g. {{mode: P2, iters: 20, order: 7}}); got residual: {self.residual!r}, "
+                             f"draw_plan: {self.draw_plan!r}")
+        return self
 
     @property
     def critic_policy(self) -> bool:

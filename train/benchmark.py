@@ -53,13 +53,24 @@ from swarm_env.sim.tasks import Task, TaskDraw, draw_seeds
 
 from .config import ConfigError, format_validation_error, read_config
 from .runs import atomic_write_text, make_run_dir, write_json
+from .task_draws import (
+    OPEN_LOOP_OPTIONS as _OPEN_LOOP_OPTIONS,
+)
+from .task_draws import (
+    REPLAN_OPTIONS as _REPLAN_OPTIONS,
+)
+from .task_draws import (
+    TaskDraws,
+    draw_plan_points,
+    draw_plan_tracker,
+    replan_from_points,
+)
 
-__all__ = ["HEADLINE_END", "HEADLINE_START", "SuiteConfig", "build_open_loop_plan", "calibrate", "headline_markdown",
-           "leaderboard", "load_suite", "publish_headline", "run_benchmark"]
+__all__ = ["HEADLINE_END", "HEADLINE_START", "SuiteConfig", "build_open_loop_plan", "calibrate", "draw_plan_points",
+           "draw_plan_tracker", "ensure_trained", "headline_markdown", "leaderboard", "load_suite", "publish_headline",
+           "replan_from_points", "run_benchmark", "train_folder"]
 
 FAMILIES = ("open_loop", "closed_loop", "learned")
-_OPEN_LOOP_OPTIONS = {"mode", "order", "iters", "lr", "lr_final", "objective", "w_attackers", "w_defenders"}
-_REPLAN_OPTIONS = {"replan_every", "iters", "lr", "lr_final", "window", "min_horizon", "omega", "max_batch"}
 
 
 class BenchController(BaseModel):
@@ -71,13 +82,19 @@ class BenchController(BaseModel):
     # with open_loop: receding-horizon re-planning (agents.mpc.RecedingHorizonController keywords:
     # replan_every, iters, window, ...) from the draw's open-loop plan: closed loop with the plan as its start
     replan: dict[str, Any] | None = None
+    # a training config (name in configs/train/ or a path) of a policy trained on the task's training draws
+    # (dagger.task: SUITE:TASK), or one per task ({TASK: CONFIG}; the row runs on those tasks): trained once
+    # into OUT/train/TASK/LABEL (resumed if killed), then evaluated on the held-out draws
+    train: str | dict[str, str] | None = None
     family: Literal["open_loop", "closed_loop", "learned"] | None = None
     tasks: list[str] | None = None  # only these tasks (None: all)
 
     @model_validator(mode="after")
     def _one(self) -> BenchController:
-        if (self.spec is None) == (self.open_loop is None):
-            raise ValueError(f"controller {self.label!r}: give exactly one of spec, open_loop")
+        if sum(x is not None for x in (self.spec, self.open_loop, self.train)) != 1:
+            raise ValueError(f"controller {self.label!r}: give exactly one of spec, open_loop, train")
+        if self.train is not None and self.replan is not None:
+            raise ValueError(f"controller {self.label!r}: replan goes with open_loop, not with train")
         if self.open_loop is not None and set(self.open_loop) - _OPEN_LOOP_OPTIONS:
             raise ValueError(f"controller {self.label!r}: open_loop takes {sorted(_OPEN_LOOP_OPTIONS)}, "
                              f"got {sorted(set(self.open_loop) - _OPEN_LOOP_OPTIONS)}")
@@ -88,10 +105,23 @@ class BenchController(BaseModel):
                              f"got {sorted(set(self.replan) - _REPLAN_OPTIONS)}")
         return self
 
+    def train_config(self, task: str) -> str | None:
+        """The training config of this row on ``task`` (None: not a trained row, or not on that task)."""
+        if isinstance(self.train, dict):
+            return self.train.get(task)
+        return self.train
+
+    def runs_on(self, task: str) -> bool:
+        if self.tasks is not None and task not in self.tasks:
+            return False
+        return not isinstance(self.train, dict) or task in self.train
+
     @property
     def kind(self) -> str:
         if self.family is not None:
             return self.family
+        if self.train is not None:
+            return "learned"
         if self.replan is not None:
             return "closed_loop"
         if self.open_loop is not None or self.spec == "stationary":
@@ -123,7 +153,7 @@ class SuiteConfig(BaseModel):
         if len(set(labels)) != len(labels):
             raise ValueError(f"controllers: labels must be unique, got {labels}")
         for c in self.controllers:
-            for t in c.tasks or []:
+            for t in [*(c.tasks or []), *(c.train if isinstance(c.train, dict) else [])]:
                 if t not in names:
                     raise ValueError(f"controller {c.label!r}: tasks names {t!r}, not a task of the suite ({names})")
         return self
@@ -150,9 +180,7 @@ def _slug(label: str) -> str:
 # -- controllers per draw ---------------------------------------------------------------------------
 def build_open_loop_plan(draw: TaskDraw, runs: int, options: dict[str, Any], dtype,
                          replan: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
-    """The per-draw open-loop Bernstein plan: from the draw's initial state (what an open-loop plan
-    may use), the best heuristic guess then ``iters`` projected-Adam iterations of the one loop
-    (:mod:`agents.optimizer`) in a deterministic mode; returns the controller for ``runs`` P0 runs
+    """The per-draw open-loop plan (:func:`draw_plan_points`) as the controller of ``runs`` P0 runs,
     and its build info. With ``replan`` (keywords of :class:`agents.mpc.RecedingHorizonController`)
     the controller re-plans from that plan in the same mode (MPC started from the open-loop plan:
     the same plan until the first re-plan, so its row against the plan's is the value of feedback)."""
@@ -160,54 +188,85 @@ def build_open_loop_plan(draw: TaskDraw, runs: int, options: dict[str, Any], dty
     import torch
 
     from agents.bernstein import basis
-    from agents.optimizer.guesses import best_guess
-    from agents.optimizer.loop import AdamState, adam_iterations
-    from agents.optimizer.objective import TrajectoryObjective
     from agents.trajectory import TrajectoryController
-    from swarm_env import Simulator
 
-    o = {"mode": "P2", "order": 7, "iters": 10, "lr": 0.3, "lr_final": 0.03, "objective": "log_hazard",
-         "w_attackers": None, "w_defenders": 0.0, **options}
     t0 = time.perf_counter()
-    sc = draw.scenario.replace(mode=o["mode"])
-    att, dfd = draw.layout(torch.float32)
-    sim = Simulator(sc, batch_size=1, seed=0, dtype=torch.float32)
-    state = sim.reset(attacker_pos=att, defender_pos=dfd)
-    obj = TrajectoryObjective.from_state(sc, state, o["mode"], int(o["order"]), dtype=torch.float32,
-                                         w_attackers=o["w_attackers"], w_defenders=o["w_defenders"],
-                                         objective=o["objective"], shared=False)
-    x0, labels = best_guess(obj)
-    j0, _, info0 = obj.evaluate(x0)
-    st = adam_iterations(obj, AdamState.start(x0, j0, info0), int(o["iters"]), float(o["lr"]), float(o["lr_final"]))
-    cp = obj.control_points(st.best_x)  # (1, M, n + 1, 3)
+    cp, info = draw_plan_points(draw, options)
     if replan is not None:
-        from agents.bernstein import BernsteinTrajectory
-        from agents.mpc import RecedingHorizonController
-
-        plan = BernsteinTrajectory(torch.as_tensor(np.asarray(cp[0])), sc.t_final)
-        ctrl = RecedingHorizonController(plan=plan, mode=o["mode"], objective=o["objective"], **replan)
-        return ctrl, {"per_draw_build_s": time.perf_counter() - t0, "guess": labels, "iters": int(o["iters"]),
-                      "order": int(o["order"]), "plan_mode": o["mode"], "replan": dict(replan)}
+        ctrl = replan_from_points(cp, draw, info, replan)
+        return ctrl, {**info, "per_draw_build_s": time.perf_counter() - t0, "replan": dict(replan)}
+    sc = draw.scenario
     t = np.arange(sc.n_steps + 1) * sc.dt / sc.t_final
     grid = np.einsum("tj,lmjc->tlmc", basis(cp.shape[2] - 1, np.clip(t, 0, 1)), cp)
     grid = np.repeat(grid, runs, axis=1)
     ctrl = TrajectoryController(torch.as_tensor(grid, dtype=dtype))
-    return ctrl, {"per_draw_build_s": time.perf_counter() - t0, "guess": labels, "iters": int(o["iters"]),
-                  "order": int(o["order"]), "plan_mode": o["mode"]}
+    return ctrl, {**info, "per_draw_build_s": time.perf_counter() - t0}
 
 
-def _controller(entry: BenchController, draw: TaskDraw, runs: int, dtype, cache: dict[str, Any]) -> tuple[Any, dict]:
+def train_folder(out: Path, task: str, label: str) -> Path:
+    """Where the benchmark trains a ``train:`` controller of ``task``: ``OUT/train/TASK/LABEL``."""
+    return Path(out) / "train" / _slug(task) / _slug(label)
+
+
+def ensure_trained(entry: BenchController, task: Task, suite: SuiteConfig, out: Path, log=print) -> Path:
+    """Train ``entry.train`` for ``task`` unless its folder holds a finished run (a killed one is resumed);
+    the config must train on this very task (``dagger.task: SUITE:TASK`` with the suite's definition of it)."""
+    from .config import load_train_config
+
+    cfg = load_train_config(entry.train_config(task.name))
+    want = f"{suite.name}:{task.name}"
+    got = cfg.dagger.task if cfg.dagger is not None else None
+    if got != want:
+        raise ConfigError(f"controller {entry.label!r}: train: {entry.train_config(task.name)!r} trains on {got or 'no task'} (dagger.task), "
+                          f"not on this suite's task {want!r}: set its dagger.task to {want} or limit the controller "
+                          "with tasks: [...]")
+    theirs = TaskDraws(got, cfg).task.data
+    if theirs != task.data:
+        raise ConfigError(f"controller {entry.label!r}: the trainer reads task {want!r} from configs/suites/{suite.name}.yaml, "
+                          "which differs from the suite given here; train on the same definition (name the suite, or "
+                          "save it under configs/suites/)")
+    folder = train_folder(out, task.name, entry.label)
+    if (folder / "results.json").exists():
+        return folder
+    from .trainers import train
+
+    resume = (folder / "config.yaml").exists()
+    log(f"  {task.name:<14} {entry.label:<26} training {entry.train_config(task.name)} into {folder}{' (resumed)' if resume else ''}")
+    if resume:  # its own saved config (the checkpoints belong to it)
+        import yaml
+
+        cfg = load_train_config(yaml.safe_load((folder / "config.yaml").read_text())["train"])
+    train(cfg, folder, resume=resume, progress=False)
+    return folder
+
+
+def _training_wall(folder: Path) -> float | None:
+    try:
+        return float(json.loads((folder / "results.json").read_text())["wall_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _controller(entry: BenchController, draw: TaskDraw, runs: int, dtype, cache: dict[str, Any],
+                out: Path | None = None) -> tuple[Any, dict]:
     if entry.open_loop is not None:
         return build_open_loop_plan(draw, runs, entry.open_loop, dtype, entry.replan)
     from agents import resolve_controller
 
     if entry.spec == "stationary":
         return None, {}
+    spec = entry.spec if entry.train is None else str(train_folder(out or Path("."), draw.task, entry.label))
     t0 = time.perf_counter()
-    ctrl = resolve_controller(entry.spec, draw.scenario)
+    ctrl = resolve_controller(spec, draw.scenario)
     build = time.perf_counter() - t0
-    if entry.kind == "learned":  # built once (loaded), reused on every draw
-        cache.setdefault(entry.label, build)
+    if entry.kind == "learned":  # built once (trained / loaded), reused on every draw
+        folder = Path(spec)
+        trained = _training_wall(folder if folder.is_dir() else folder.parent)
+        cache.setdefault(entry.label, trained if trained is not None else build)
+    if getattr(ctrl, "draw_plan", None) is not None:  # a residual on the draw's own plan: build it (per draw)
+        tracker, info = draw_plan_tracker(draw, ctrl.draw_plan)
+        ctrl.set_base(tracker)
+        return ctrl, info
     return ctrl, {}
 
 
@@ -216,9 +275,9 @@ def _result_path(out: Path, task: str, label: str, draw: TaskDraw) -> Path:
 
 
 def _controller_ident(controller: dict[str, Any]) -> dict[str, Any]:
-    """A controller's part of a result's identity: without ``replan`` when it has none (results
-    saved before the field existed, and those saved with ``replan: null``, name the same controller)."""
-    return {k: v for k, v in controller.items() if not (k == "replan" and v is None)}
+    """A controller's part of a result's identity: without ``replan`` / ``train`` when it has none (results
+    saved before the fields existed, and those saved with ``null``, name the same controller)."""
+    return {k: v for k, v in controller.items() if not (k in ("replan", "train") and v is None)}
 
 
 def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path, log=print) -> dict[str, Any]:
@@ -231,6 +290,14 @@ def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path
     path = _result_path(out, draw.task, entry.label, draw)
     ident = {"draw": draw.to_dict(), "scenario": draw.scenario.to_dict(), "controller": _controller_ident(entry.model_dump()),
              "runs": cfg.runs, "seed": cfg.seed, "dtype": cfg.dtype}
+    if entry.train is not None:  # the policy trained: a retrained folder is another controller
+        import hashlib
+
+        policy = train_folder(out, draw.task, entry.label) / "best_policy.pt"
+        if not policy.is_file():
+            raise ConfigError(f"controller {entry.label!r}: {policy} is missing: run swarm benchmark without --only-saved "
+                              "to train it")
+        ident["policy_sha256"] = hashlib.sha256(policy.read_bytes()).hexdigest()
     if path.exists():
         saved = json.loads(path.read_text())
         if isinstance(saved.get("ident"), dict) and isinstance(saved["ident"].get("controller"), dict):
@@ -241,7 +308,7 @@ def run_cell(entry: BenchController, draw: TaskDraw, cfg: SuiteConfig, out: Path
         return saved
     dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
     cache: dict[str, Any] = {}
-    ctrl, info = _controller(entry, draw, cfg.runs, dtype, cache)
+    ctrl, info = _controller(entry, draw, cfg.runs, dtype, cache, out)
     att, dfd = draw.layout(dtype)
     res = evaluate_controller(ctrl, draw.scenario, mode="P0", runs=cfg.runs, seed=cfg.seed, layout_seed=None,
                               dtype=dtype, attacker_pos=att, defender_pos=dfd)
@@ -506,13 +573,15 @@ def run_benchmark(cfg: SuiteConfig, out: str | Path, *, tasks: list[str] | None 
         if not all(d.heldout for d in draws):
             log(f"  note: {task.name}: some named draws are training draws (seeds below the held-out range)")
         for entry in entries:
-            if entry.tasks is not None and task.name not in entry.tasks:
+            if not entry.runs_on(task.name):
                 continue
             if only_saved:
                 gone = [d.label for d in draws if not _result_path(out, task.name, entry.label, d).exists()]
                 if gone:
                     missing.append(f"{task.name} / {entry.label}: draws {', '.join(gone)} not evaluated")
                     continue
+            if entry.train is not None and not only_saved:
+                ensure_trained(entry, task, cfg, out, log)
             recs = [run_cell(entry, d, cfg, out, log) for d in draws]
             rows.append(_row(task, entry, recs))
     board = leaderboard(rows)

@@ -33,6 +33,7 @@ import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from agents.spec import (
+    DRAW_PLAN,
     NonNeg,
     NonNegInt,
     PolicySpec,
@@ -148,6 +149,13 @@ class DaggerSection(Strict):
     """
 
     teacher: str
+    # "SUITE:TASK" (a task of configs/suites/SUITE.yaml): train on the task's TRAINING draws (each draw its
+    # own scenario and positions; never a held-out one) instead of the scenario's layouts: `layouts` draws per
+    # round from a pool of `layout_pool` (include_nominal does not apply); the teacher may then be
+    # "mpc:draw_plan?..." (re-planning from each draw's own plan, policy.draw_plan) and the periodic
+    # evaluation and select: run on validation draws of the task (eval_draws, select.layouts)
+    task: str | None = None
+    eval_draws: PosInt = 8
     rounds: PosInt = 4
     runs: PosInt = 200  # engagements per round (one batch), split evenly over the layouts
     layouts: PosInt = 1
@@ -166,6 +174,10 @@ class DaggerSection(Strict):
                              "every layout gets the same number of engagements")
         if not self.teacher.strip():
             raise ValueError("dagger.teacher: give the teacher's controller spec, e.g. 'mpc:runs/opt_small'")
+        if self.task is not None and (self.task.count(":") != 1 or not all(self.task.split(":"))):
+            raise ValueError(f"dagger.task: give SUITE:TASK (e.g. paper_calibrated:small_20v5), got {self.task!r}")
+        if self.teacher.split("?")[0] == "mpc:draw_plan" and self.task is None:
+            raise ValueError("dagger.teacher 'mpc:draw_plan...' re-plans from each task draw's plan: set dagger.task too")
         return self
 
 
@@ -220,7 +232,21 @@ class TrainConfig(PolicySpec):
             if self.algo == "dagger" and self.dagger is None:
                 raise ValueError("algo dagger needs a dagger: section with its teacher, e.g. "
                                  "dagger: {teacher: 'mpc:runs/opt_small'}")
+            task = self.dagger.task if self.dagger is not None else None
+            if self.policy.residual == DRAW_PLAN and task is None:
+                raise ValueError(f"policy.residual: {DRAW_PLAN} (each draw's own plan) needs the draws of a task: set "
+                                 "dagger.task: SUITE:TASK (algo: dagger)")
+            if task is not None and (self.policy.residual or "").startswith("plan:"):
+                raise ValueError(f"policy.residual: {self.policy.residual!r} is one layout's plan, but dagger.task trains "
+                                 f"on a task's draws (every draw its own positions): use residual: {DRAW_PLAN} with "
+                                 "policy.draw_plan, a heuristic (greedy), or none")
+            if task is not None and (self.env.layout_seed is not None or self.env.attacker_layouts is not None):
+                raise ValueError("env.layout_seed / env.attacker_layouts: the draws of dagger.task give every "
+                                 "engagement's positions; remove them")
             return self
+        if self.policy.residual == DRAW_PLAN:
+            raise ValueError(f"policy.residual: {DRAW_PLAN} is trained by algo: dagger with dagger.task (got algo: "
+                             f"{self.algo})")
         if self.dagger is not None:
             raise ValueError(f"dagger: is the section of algo dagger, not of algo {self.algo}; remove it or set algo: dagger")
         if self.anchor is not None and self.algo != "ppo":
@@ -404,7 +430,7 @@ def plan_paths(cfg: TrainConfig) -> list[tuple[str, str]]:
     for field, spec in specs:
         kind, colon, rest = (spec or "").partition(":")
         path = rest.partition("?")[0]
-        if colon and kind in ("plan", "mpc") and path:
+        if colon and kind in ("plan", "mpc") and path and path != DRAW_PLAN:
             out.append((field, path))
     return out
 

@@ -64,3 +64,7 @@ controllers:
   # the same without the 20 s window (each re-plan optimises the rest of the engagement): the test of
   # the window as the cause of swarm_240v40's MPC-from-plan row falling below its plan
   - {label: "MPC from the plan, full horizon", open_loop: {mode: P2, iters: 20, order: 7}, replan: {replan_every: 5.0, iters: 3, window: null}, tasks: [swarm_240v40]}
+  # learned on each task's TRAINING draws (trained once by this command into OUT/train/TASK/LABEL): the DAgger
+  # student of "MPC from the per-draw plan", a residual on the same per-draw plan as the open-loop row, with no
+  # optimisation online (its plan is made at t = 0, as the open-loop row's)
+  - {label: "DAgger student on the per-draw plan", train: {small_20v5: dagger_task_small, paper_50v50: dagger_task_50v50}}

@@ -54,7 +54,7 @@ def test_leaderboard_files_rows_and_resume(tmp_path):
 
 
 def test_bad_suites_are_refused_before_anything_runs():
-    with pytest.raises(ConfigError, match="exactly one of spec, open_loop"):
+    with pytest.raises(ConfigError, match="exactly one of spec, open_loop, train"):
         _suite(controllers=[{"label": "x"}])
     with pytest.raises(ConfigError, match="not a task of the suite"):
         _suite(controllers=[{"label": "g", "spec": "greedy", "tasks": ["nope"]}])

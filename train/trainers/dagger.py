@@ -25,6 +25,18 @@ student's own mistakes part of its training set:
 4. the student is fitted to all samples so far (mean squared error of its tanh output, ``epochs``
    passes, Adam at ``lr``, minibatches in a seeded order).
 
+**On a task** (``dagger.task: SUITE:TASK``, a task of ``configs/suites/SUITE.yaml``,
+:mod:`swarm_env.sim.tasks`) the engagements of a round are ``dagger.layouts`` of the task's
+*training* draws (a pool of ``dagger.layout_pool``, cycled; each draw its own scenario, swarm and
+defence; held-out draws are refused), ``runs / layouts`` P0 engagements each. With
+``policy.residual: draw_plan`` the student's base is each draw's own open-loop plan
+(``policy.draw_plan``: the recipe of :func:`train.benchmark.draw_plan_points`, the per-draw plan of
+the leaderboard), and the teacher ``mpc:draw_plan?...`` re-plans from that same plan (the
+leaderboard's "MPC from the per-draw plan"); the student then needs no optimisation online beyond
+the plan made at t = 0. The periodic evaluation and ``select:`` run on validation draws of the
+task (training distribution, a seed stream of their own: :data:`train.task_draws.TASK_VALIDATION_OFFSET`), with
+the Rao-Blackwellised HVU survival pooled over the draws.
+
 A round is the unit of ``eval.freq`` / ``checkpoint.freq``. Checkpoints (``ckpt_*_state.pt``) hold
 the policy and the aggregated samples as tensors (read with ``weights_only=True``), so ``--resume``
 after a kill continues with the same data and a resumed run equals an uninterrupted one. The run
@@ -46,9 +58,10 @@ from swarm_env import Scenario, SimState, Simulator, layout_set, load_scenario
 from swarm_env.sim.rng import training_layout_seeds
 
 from ..config import TrainConfig
+from ..task_draws import TASK_VALIDATION_OFFSET, TaskDraws
 from .feedback_loop import FeedbackTrainer, layout_cycle, train_feedback
 
-__all__ = ["DaggerRecorder", "collection_seed", "train_dagger"]
+__all__ = ["TASK_VALIDATION_OFFSET", "DaggerRecorder", "TaskDraws", "collection_seed", "train_dagger"]  # re-exported
 
 STATE_FORMAT = "swarm-engage dagger training state v1"
 _COLLECTION_SEED_BASE = 3_000_000
@@ -123,7 +136,11 @@ class _Dagger(FeedbackTrainer):
         self.scenario = scenario.replace(mode=d.mode)
         self.ctrl = APGController.from_config(cfg, name="dagger")
         self._resolve = lambda: resolve_controller(d.teacher, self.scenario)
-        self._resolve()  # a bad spec fails here, before any round
+        self.draws = TaskDraws(d.task, cfg) if d.task is not None else None
+        if self.draws is None:
+            self._resolve()  # a bad spec fails here, before any round
+        elif not d.teacher.startswith("mpc:draw_plan"):
+            self.draws.teacher(d.teacher, self.draws.pool[0], self.draws.pool[0].scenario)
         self.layout_seed = cfg.env.layout_seed if cfg.env.layout_seed is not None else 0
         self.pool = training_layout_seeds(d.layout_pool, offset=cfg.seed)
         self.defenders = layout_set(self.scenario, self.layout_seed, [self.layout_seed])[1]
@@ -146,8 +163,55 @@ class _Dagger(FeedbackTrainer):
             raise ValueError("the checkpoint's samples do not match the policy's observation size")
         self.x, self.y = x, y
 
+    def evaluate(self) -> dict[str, Any] | None:
+        """Task mode: the periodic evaluation on ``dagger.eval_draws`` validation draws (else None: the
+        shared loop's evaluation on the config's scenario)."""
+        if self.draws is None:
+            return None
+        e = self.cfg.eval
+        return self.draws.evaluate(self.ctrl, self.draws.validation(self.d.eval_draws),
+                                   max(1, e.episodes // self.d.eval_draws), e.seed, e.mode)
+
+    def validation_units(self, ctrl: APGController) -> Any:
+        """Task mode: per-draw validation survivals of ``ctrl`` for ``select:`` (else None)."""
+        import numpy as np
+
+        if self.draws is None:
+            return None
+        sel = self.cfg.select
+        res = self.draws.evaluate(ctrl, self.draws.validation(sel.layouts), sel.runs, sel.seed)
+        return np.asarray(res["by_draw"]), {"draws": res["draws"], "hvu_survival": res["hvu_survival"],
+                                            "wall_s": res["wall_s"]}
+
+    def _collect_task(self, round_: int) -> tuple[torch.Tensor, torch.Tensor, float, float]:
+        d, draws = self.d, self.draws
+        per = d.runs // d.layouts
+        xs, ys, alive, teacher_s = [], [], [], 0.0
+        self.ctrl.policy.eval()
+        for j, draw in enumerate(draws.round_draws(round_, d.layouts)):
+            sc = draw.scenario.replace(mode=d.mode)
+            teacher = draws.teacher(d.teacher, draw, sc)
+            draws.prepare(self.ctrl, draw)
+            rec = DaggerRecorder(teacher, self.ctrl, teacher_acts=round_ < d.teacher_rounds)
+            sim = Simulator(sc, batch_size=per, seed=1_000 * collection_seed(self.cfg.seed, round_) + j)
+            att, dfd = draw.layout(torch.float32)
+            sim.reset(attacker_pos=att.expand(per, *att.shape), defender_pos=dfd.expand(per, *dfd.shape))
+            rec.reset(sim)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                sim.rollout(rec)
+            wall = time.perf_counter() - t0
+            teacher_s += float(teacher.cost_summary()["replan_wall_s"]) if hasattr(teacher, "cost_summary") else wall
+            x, y = rec.samples()
+            xs.append(x)
+            ys.append(y)
+            alive.append(sim.state.hvu_alive.double().mean())
+        return torch.cat(xs), torch.cat(ys), float(torch.stack(alive).mean()), teacher_s
+
     def collect(self, round_: int) -> tuple[torch.Tensor, torch.Tensor, float, float]:
         """Round ``round_``'s samples, the acting controller's P0 survival and the teacher's seconds."""
+        if self.draws is not None:
+            return self._collect_task(round_)
         teacher = self._resolve()
         rec = DaggerRecorder(teacher, self.ctrl, teacher_acts=round_ < self.d.teacher_rounds)
         sim = Simulator(self.scenario, batch_size=self.d.runs, seed=collection_seed(self.cfg.seed, round_))

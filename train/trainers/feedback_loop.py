@@ -68,6 +68,16 @@ class FeedbackTrainer:
     def load(self, data: dict[str, Any]) -> None:
         raise NotImplementedError
 
+    def evaluate(self) -> dict[str, Any] | None:
+        """The periodic evaluation of the policy, when the trainer has its own (a task's validation draws);
+        None: :func:`train.evaluation.evaluate_training` on the config's scenario."""
+        return None
+
+    def validation_units(self, ctrl: APGController) -> Any:
+        """``(per-unit validation survivals, info)`` of ``ctrl`` for ``select:`` when the trainer has its own
+        validation draws; None: :func:`train.trainers.selection.select_policy`'s layouts."""
+        return None
+
 
 def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | None, progress: bool,
                    make_trainer: Any) -> dict[str, Any]:
@@ -117,7 +127,7 @@ def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | 
 
     def evaluate(it: int, final: bool = False) -> dict[str, Any]:
         ctrl.policy.eval()
-        out = evaluate_training(ctrl, cfg, scenario)
+        out = tr.evaluate() or evaluate_training(ctrl, cfg, scenario)
         ctrl.policy.train()
         rec = evals.record(out, it, final, lambda: atomic_write_bytes(run / "best_policy.pt",
                                                                      torch_bytes(save_apg_policy(ctrl.policy))),
@@ -161,7 +171,8 @@ def train_feedback(cfg: TrainConfig, run: Path, resume: bool, argv: list[str] | 
             selection = select_policy(
                 run, cfg, scenario,
                 lambda k: APGController.from_config(cfg, load_apg_policy(candidates.path(k), cfg), name=f"{algo} {k}"),
-                lambda k: copy_candidate(run, k, ("policy.pt",)))
+                lambda k: copy_candidate(run, k, ("policy.pt",)),
+                per_unit=tr.validation_units)
         result = {"name": cfg.name, "algo": algo, "layout": cfg.layout, "scenario": cfg.scenario, "timesteps": n,
                   "iterations": n, "engagement_seconds": eng_s, "wall_s": elapsed(),
                   "wall_s_this_session": time.perf_counter() - t0, "final_eval": final,

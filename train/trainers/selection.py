@@ -127,13 +127,16 @@ def choose(by: dict[int, np.ndarray], level: float = 0.95) -> tuple[int, str, di
 
 
 def select_policy(run: Path, cfg: Any, scenario: Any, controller: Callable[[int], Any],
-                  install: Callable[[int], None]) -> dict[str, Any]:
+                  install: Callable[[int], None], per_unit: Callable[[Any], Any] | None = None) -> dict[str, Any]:
     """Evaluate the run's candidates on the validation draws and install the chosen one.
 
     Args:
         run: the run folder; cfg: its TrainConfig (``cfg.select`` set); scenario: its scenario.
         controller: candidate step -> the controller of that candidate.
         install: candidate step -> copies its files to the run's ``best_*`` files.
+        per_unit: the trainer's own validation (a task's validation draws, :mod:`train.trainers.dagger`):
+            controller -> ``(per-draw survivals, info with "draws", "hvu_survival", "wall_s")``, the same
+            draws and P0 numbers for every candidate; None, or a call returning None: the layouts above.
 
     Returns:
         The content of ``selection.json`` (also written, with ``best.json``).
@@ -148,8 +151,15 @@ def select_policy(run: Path, cfg: Any, scenario: Any, controller: Callable[[int]
     defenders = cfg.env.layout_seed if cfg.env.layout_seed is not None else (cfg.eval.layout_seed or 0)
     rows: list[dict[str, Any]] = []
     by: dict[int, np.ndarray] = {}
+    own = None
     for n in steps:
-        res = evaluate_controller(controller(n), scenario, mode="P0", runs=sel.runs, seed=sel.seed,
+        ctrl = controller(n)
+        got = per_unit(ctrl) if per_unit is not None else None
+        if got is not None:
+            by[n], own = np.asarray(got[0], dtype=np.float64), got[1]
+            rows.append({"step": n, "hvu_survival": own["hvu_survival"], "wall_s": own["wall_s"]})
+            continue
+        res = evaluate_controller(ctrl, scenario, mode="P0", runs=sel.runs, seed=sel.seed,
                                   layout_seed=defenders, attacker_layouts=layouts)
         by[n] = np.asarray(res["hvu_survival_by_layout"], dtype=np.float64)
         rows.append({"step": n, "hvu_survival": res["hvu_survival_layout_mean"], "wall_s": res["wall_s"]})
@@ -159,14 +169,19 @@ def select_policy(run: Path, cfg: Any, scenario: Any, controller: Callable[[int]
         row["minus_final"] = diffs[row["step"]]
     chosen = next(r for r in rows if r["step"] == pick)
     install(pick)
+    validation = {"layouts": layouts, "runs_per_layout": sel.runs, "seed": sel.seed, "defenders_layout_seed":
+                  defenders, "mode": "P0", "level": sel.level,
+                  "note": "training-distribution layouts (training_layout_seeds offset "
+                          f"{VALIDATION_OFFSET}), disjoint from the training pool and the held-out layouts; "
+                          "every candidate on the same layouts and P0 draws"}
+    if own is not None:
+        validation = {"draws": own["draws"], "runs_per_draw": sel.runs, "seed": sel.seed, "mode": "P0", "level": sel.level,
+                      "note": "the task's validation draws (training distribution, their own seed stream, disjoint "
+                              "from the training pool and the held-out draws); per-draw Rao-Blackwellised survival; "
+                              "every candidate on the same draws and P0 draws"}
     out = {
         "loads": "best_policy.pt", "selected_step": chosen["step"], "final_step": final, "reason": reason,
-        "validation": {"layouts": layouts, "runs_per_layout": sel.runs, "seed": sel.seed, "defenders_layout_seed":
-                       defenders, "mode": "P0", "level": sel.level,
-                       "note": "training-distribution layouts (training_layout_seeds offset "
-                               f"{VALIDATION_OFFSET}), disjoint from the training pool and the held-out layouts; "
-                               "every candidate on the same layouts and P0 draws"},
-        "candidates": rows,
+        "validation": validation, "candidates": rows,
     }
     write_json(run / "selection.json", out)
     write_json(run / "best.json", {"timesteps": chosen["step"], "hvu_survival": chosen["hvu_survival"]["mean"],
