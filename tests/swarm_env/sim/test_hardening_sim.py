@@ -173,14 +173,7 @@ def test_auto_keeps_all_pairs_for_a_dense_swarm_of_20000():
     assert times[0] <= 2.0 * times[1] + 0.5, times  # within 2x of the all-pairs path (the best here)
 
 
-def test_auto_takes_the_lists_for_a_sparse_swarm():
-    n = 10_000
-    k = (n / 100) ** (1 / 3)
-    sc = load_scenario("paper_100v25", n_attackers=n, n_defenders=n // 4, attacker_spread=10 * k,
-                       attacker_distance=40 * k, defender_radius=8 * k)
-    sim = Simulator(sc, 1, seed=0)
-    sim.reset()
-    assert sim.interaction_path() == "neighbor"
+# (a sparse large swarm taking the lists: tests/swarm_env/sim/test_neighbors.py::test_auto_selection_and_scenario_fields)
 
 
 # -- 8. seeds and indices --------------------------------------------------------------------------------
