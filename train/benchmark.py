@@ -45,7 +45,7 @@ import json
 import re
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -138,6 +138,9 @@ class SuiteConfig(BaseModel):
     runs: int = Field(20, ge=1, le=100_000)
     draws: int = Field(4, ge=1, le=10_000)
     draw_offset: int = Field(0, ge=0)
+    # more (or fewer) held-out draws for some tasks: {TASK: n} (a cheap task can afford the draws that make
+    # its paired intervals tight)
+    task_draws: dict[str, Annotated[int, Field(ge=1, le=10_000)]] = {}
     seed: int = Field(0, ge=0)
     dtype: Literal["float32", "float64"] = "float32"
     tasks: list[dict[str, Any]]
@@ -152,6 +155,9 @@ class SuiteConfig(BaseModel):
         labels = [c.label for c in self.controllers]
         if len(set(labels)) != len(labels):
             raise ValueError(f"controllers: labels must be unique, got {labels}")
+        for t in self.task_draws:
+            if t not in names:
+                raise ValueError(f"task_draws names {t!r}, not a task of the suite ({names})")
         for c in self.controllers:
             for t in [*(c.tasks or []), *(c.train if isinstance(c.train, dict) else [])]:
                 if t not in names:
@@ -566,10 +572,10 @@ def run_benchmark(cfg: SuiteConfig, out: str | Path, *, tasks: list[str] | None 
     missing: list[str] = []
     for task in chosen:
         if param_seeds or layout_seeds:
-            default = draw_seeds(cfg.draws, cfg.draw_offset)
+            default = draw_seeds(cfg.task_draws.get(task.name, cfg.draws), cfg.draw_offset)
             draws = task.draws(param_seeds or default, layout_seeds or default)
         else:
-            draws = task.heldout_draws(cfg.draws, cfg.draw_offset)
+            draws = task.heldout_draws(cfg.task_draws.get(task.name, cfg.draws), cfg.draw_offset)
         if not all(d.heldout for d in draws):
             log(f"  note: {task.name}: some named draws are training draws (seeds below the held-out range)")
         for entry in entries:

@@ -8,6 +8,9 @@
 name: paper_calibrated
 runs: 10
 draws: 10
+# the small task is cheap: 30 held-out draws there, so that its paired intervals can separate rows a few
+# hundredths apart (10 draws left +0.07 differences undecided)
+task_draws: {small_20v5: 30}
 seed: 0
 tasks:
   - name: small_20v5

@@ -62,6 +62,20 @@ def test_bad_suites_are_refused_before_anything_runs():
         _suite(tasks=[{**TINY, "colour": "red"}])
     with pytest.raises(ConfigError, match="open_loop takes"):
         _suite(controllers=[{"label": "p", "open_loop": {"iterations": 3}}])
+    with pytest.raises(ConfigError, match="task_draws names 'nope'"):
+        _suite(task_draws={"nope": 3})
+    with pytest.raises(ConfigError, match="not a task of the suite"):
+        _suite(controllers=[{"label": "s", "train": {"nope": "dagger_task_small"}}])
+    with pytest.raises(ConfigError, match="replan goes with open_loop"):
+        _suite(controllers=[{"label": "s", "train": "dagger_task_small", "replan": {"iters": 1}}])
+    trained = _suite(controllers=[{"label": "s", "train": {"tiny": "dagger_task_small"}}]).controllers[0]
+    assert trained.kind == "learned" and trained.runs_on("tiny") and trained.train_config("tiny") == "dagger_task_small"
+
+
+def test_a_task_can_have_more_held_out_draws_than_the_suite(tmp_path):
+    res = run_benchmark(_suite(draws=1, task_draws={"tiny": 2}, runs=2,
+                               controllers=[{"label": "stationary", "spec": "stationary"}]), tmp_path, log=lambda *_: None)
+    assert res["rows"][0]["draws"] == ["p1000000-l1000000", "p1000001-l1000001"]
 
 
 def test_cli_names_the_draws(tmp_path, capsys):

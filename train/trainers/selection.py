@@ -108,7 +108,7 @@ def paired_difference(a: np.ndarray, b: np.ndarray, level: float = 0.95) -> dict
     return {"mean": mean, "lo": mean - half, "hi": mean + half}
 
 
-def choose(by: dict[int, np.ndarray], level: float = 0.95) -> tuple[int, str, dict[int, dict[str, float]]]:
+def choose(by: dict[int, np.ndarray], level: float = 0.95, unit: str = "layouts") -> tuple[int, str, dict[int, dict[str, float]]]:
     """The rule of the module docstring on per-layout validation survivals ``by`` (step -> (L,) array,
     the same layouts and draws for every step): ``(chosen step, reason, step -> difference to the final)``."""
     steps = sorted(by)
@@ -121,9 +121,9 @@ def choose(by: dict[int, np.ndarray], level: float = 0.95) -> tuple[int, str, di
         d = diffs[pick]
         return pick, (f"step {pick} beats the final policy (step {final}) on the validation draws by "
                       f"{d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}] (the {level:.0%} paired interval over "
-                      f"{n_layouts} layouts excludes 0)"), diffs
+                      f"{n_layouts} {unit} excludes 0)"), diffs
     return final, (f"the final policy (step {final}): no earlier candidate is better by the {level:.0%} paired "
-                   f"interval over {n_layouts} validation layouts (ties prefer the later policy)"), diffs
+                   f"interval over {n_layouts} validation {unit} (ties prefer the later policy)"), diffs
 
 
 def select_policy(run: Path, cfg: Any, scenario: Any, controller: Callable[[int], Any],
@@ -164,7 +164,7 @@ def select_policy(run: Path, cfg: Any, scenario: Any, controller: Callable[[int]
         by[n] = np.asarray(res["hvu_survival_by_layout"], dtype=np.float64)
         rows.append({"step": n, "hvu_survival": res["hvu_survival_layout_mean"], "wall_s": res["wall_s"]})
     final = steps[-1]
-    pick, reason, diffs = choose(by, sel.level)
+    pick, reason, diffs = choose(by, sel.level, "layouts" if own is None else "draws")
     for row in rows:
         row["minus_final"] = diffs[row["step"]]
     chosen = next(r for r in rows if r["step"] == pick)

@@ -111,7 +111,7 @@ def test_dagger_on_a_task_trains_selects_on_validation_draws_and_the_benchmark_r
     res = run_benchmark(suite, out, log=lambda *_: None)
     folder = train_folder(out, "tiny", "student")
     sel = json.loads((folder / "selection.json").read_text())
-    assert len(sel["validation"]["draws"]) == 2 and sel["selected_step"] == 1
+    assert len(sel["validation"]["draws"]) == 2 and sel["selected_step"] == 1 and "validation draws" in sel["reason"]
     hist = json.loads((folder / "eval_history.json").read_text())
     assert hist[-1]["task"] == "quick:tiny" and len(hist[-1]["draws"]) == 2
     state = torch.load(sorted((folder / "checkpoints").glob("*_state.pt"))[-1], weights_only=True)
