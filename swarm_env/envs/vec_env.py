@@ -4,11 +4,16 @@ Two layouts:
 
 * ``layout="shared"`` (parameter sharing): each (engagement b, defender k) pair is one slot,
   slot index ``b * M + k``; observation and action spaces are a single defender's
-  (:mod:`swarm_env.hvu_defense_v0`). A defender's death (P0 destroyed, P3 dropped) is ``done``
-  for its slot, with ``infos[i]["terminal_observation"]`` its last real observation; the slot
-  then carries the absorbing "dead" observation (all zeros) with reward 0 and ``done`` False until
-  its engagement resets (its actions are ignored). When an engagement ends every living slot of it
-  is ``done``.
+  (:mod:`swarm_env.hvu_defense_v0`). Every slot of an engagement receives the engagement's team
+  reward at every decision and is ``done`` exactly when the engagement ends, so each slot's
+  return is the team's return. A defender's death (P0 destroyed, P3 dropped) does not end its
+  slot's episode: the slot carries the absorbing "dead" observation (all zeros; with
+  ``critic_state`` the defender's own columns are zeros and the global state and id stay) and its
+  actions are ignored, but it still receives the team reward until the engagement ends. (Ending a
+  slot at its death, with reward 0 afterwards, as PettingZoo's removal of a departed agent would,
+  credits a defender only with the team reward while it lives: the HVU's later losses, every team
+  reward here being <= 0 but for the optional shaping, are then escaped by dying, and PPO on the
+  slots' returns learned to lose its defenders and the HVU: issue 28, docs/learning.md.)
 * ``layout="centralised"``: one slot per engagement, the global state as observation and
   Box(-1, 1, (M * 3,)) actions (as :mod:`swarm_env.envs.gym_env`).
 * ``layout="shared", critic_state=True`` (centralised training, decentralised execution, as
@@ -186,8 +191,13 @@ class HVUDefenseVecEnv(VecEnv):
         st = self._core.state
         if raw is None:
             raw = self._raw_obs(st)
-        if self.layout == "shared":  # absorbing "dead" observation: zeros
-            raw = raw * self._core.active(st).reshape(-1, 1).to(raw.dtype)
+        if self.layout == "shared":  # absorbing "dead" observation: zeros (a critic row keeps the state and id)
+            alive = self._core.active(st).reshape(-1, 1).to(raw.dtype)
+            if self.critic_state:
+                d = self.config.obs.obs_dim
+                raw = torch.cat([raw[:, :d] * alive, raw[:, d:]], dim=1)
+            else:
+                raw = raw * alive
         return raw.cpu().numpy().copy()
 
     # -- VecEnv API ---------------------------------------------------------------------------
@@ -233,12 +243,11 @@ class HVUDefenseVecEnv(VecEnv):
         ended = res.ended
         m = self.n_defenders
         final_t = res.observation.reshape(self.num_envs, -1)
-        final = final_t.cpu().numpy()
-        if self.layout == "shared":
-            acting = res.active_before
-            rewards = (res.reward[:, None] * acting).to(torch.float32).reshape(-1).numpy()
-            done_t = acting & (res.died | ended[:, None])
-            trunc_t = done_t & res.truncated[:, None] & ~res.died
+        final = self._obs(final_t)  # terminal observations: a slot dead at the end shows the dead one
+        if self.layout == "shared":  # the team's reward and end for every slot, the dead included (docstring)
+            rewards = res.reward[:, None].expand(-1, m).to(torch.float32).reshape(-1).numpy()
+            done_t = ended[:, None].expand(-1, m)
+            trunc_t = done_t & res.truncated[:, None]
         else:
             rewards = res.reward.to(torch.float32).numpy()
             done_t, trunc_t = ended, res.truncated

@@ -398,7 +398,8 @@ class AnchorPenalty(BaseCallback):
         self.labels.labels.clear()
         obs = torch.as_tensor(buf.observations.reshape(n * buf.n_envs, -1), dtype=torch.float32)
         y = torch.as_tensor(lab.reshape(n * buf.n_envs, -1), dtype=torch.float32)
-        keep = obs.abs().sum(-1) > 0  # the absorbing dead observation is all zeros
+        d = getattr(self.model.policy, "actor_dim", obs.shape[1])  # a critic row keeps the state when dead
+        keep = obs[:, :d].abs().sum(-1) > 0  # the absorbing dead observation: the defender's own columns zero
         self._pending = (obs[keep], y[keep])
 
     def _on_rollout_start(self) -> None:  # after the PPO update of the last rollout

@@ -20,8 +20,10 @@ M = 5
 
 @pytest.mark.parametrize("mode", ["P0", "P2", "P3"])
 def test_equals_separate_parallel_envs(mode):
-    """Same seeds and actions: identical observations, rewards, dones, terminal observations,
-    over several auto-resets and through individual deaths."""
+    """Same seeds and actions: identical observations, rewards, dones, terminal observations of the
+    living defenders, over several auto-resets and through individual deaths; a departed defender's
+    slot (gone from the ParallelEnv's agents) keeps the dead observation and the team reward until
+    its engagement ends."""
     b, s = 4, 11
     venv = HVUDefenseVecEnv(b, mode=mode, **FIGHT)
     assert venv.seed(s)[:: M] == [s + i for i in range(b)]
@@ -29,7 +31,7 @@ def test_equals_separate_parallel_envs(mode):
     envs = [parallel_env(mode=mode, **FIGHT) for _ in range(b)]
     obs = [e.reset(seed=s + i)[0] for i, e in enumerate(envs)]
     rng = np.random.default_rng(0)
-    deaths = resets = 0
+    deaths = resets = dead_steps = 0
     for _ in range(50):  # 2.5 episodes
         a = rng.uniform(-1.2, 1.2, (b * M, 3)).astype(np.float32)
         ov_next, rv, dv, iv = venv.step(a)
@@ -42,25 +44,33 @@ def test_equals_separate_parallel_envs(mode):
                     assert not ov[slot].any()  # absorbing dead observation
             acting = list(e.agents)
             o, r, te, tr, _ = e.step({n: a[i * M + int(n.split("_")[1])] for n in acting})
+            over = not e.agents
+            team = next(iter(r.values()))
             for k in range(M):
                 name, slot = f"defender_{k}", i * M + k
+                assert rv[slot] == pytest.approx(team, abs=1e-6)  # every slot: the team reward
+                assert dv[slot] == over  # every slot: done when the engagement ends, not at a death
                 if name not in acting:
-                    assert rv[slot] == 0 and not dv[slot]
+                    dead_steps += 1
+                    if over:
+                        assert not iv[slot]["terminal_observation"].any()
                     continue
-                assert rv[slot] == pytest.approx(r[name], abs=1e-6)
-                assert dv[slot] == (te[name] or tr[name])
+                deaths += int(te[name] and not over)
                 if dv[slot]:
-                    np.testing.assert_allclose(iv[slot]["terminal_observation"], o[name], atol=1e-6)
-                    assert iv[slot]["TimeLimit.truncated"] == tr[name]
-                    deaths += int(te[name] and bool(e.agents))
-            if not e.agents:
+                    assert iv[slot]["TimeLimit.truncated"] == any(tr.values())
+                    term = iv[slot]["terminal_observation"]
+                    if term.any():
+                        np.testing.assert_allclose(term, o[name], atol=1e-6)
+                    else:  # died in the last decision: the dead observation
+                        assert o[name][6] == 0.0
+            if over:
                 o, _ = e.reset()
                 resets += 1
             obs[i] = o
         ov = ov_next
     assert resets >= 2 * b
     if mode != "P2":
-        assert deaths > 0
+        assert deaths > 0 and dead_steps > 0
 
 
 def test_done_and_truncation_signals_around_a_death_and_at_t_final():
@@ -73,23 +83,64 @@ def test_done_and_truncation_signals_around_a_death_and_at_t_final():
         a = rng.uniform(-1.2, 1.2, (M, 3)).astype(np.float32)
         obs, rew, done, info = venv.step(a)
         alive = venv.simulator.state.defender_alive[0]
+        assert np.all(rew == rew[0])  # the team reward in every slot, the dead included
         if step < 19:
+            assert not done.any()  # a death does not end the slot's episode
             for k in range(M):
-                if k in dead:
-                    assert not done[k] and rew[k] == 0 and not obs[k].any()
-                elif done[k]:
+                if not bool(alive[k]):
                     dead.add(k)
-                    assert not bool(alive[k]) and info[k]["TimeLimit.truncated"] is False
-                    assert info[k]["terminal_observation"][6] == 0.0  # own Q (alive flag) 0
                     assert not obs[k].any()
-        else:  # t_f: living slots done and truncated, dead ones not done; the engagement reset
-            for k in range(M):
-                assert bool(done[k]) == (k not in dead)
-                if k not in dead:
-                    assert info[k]["TimeLimit.truncated"] is True
+                else:
+                    assert obs[k].any()
+        else:  # t_f: every slot done and truncated, the dead ones with the dead observation; reset
+            assert done.all() and all(i["TimeLimit.truncated"] is True for i in info)
+            for k in dead:
+                assert not info[k]["terminal_observation"].any()
             assert int(venv.simulator.state.step[0]) == 0
             assert obs.any(axis=1).all()  # every slot back alive
     assert dead
+
+
+@pytest.mark.parametrize("critic_state", [False, True])
+def test_every_slot_returns_the_team_return_through_deaths(critic_state):
+    """Issue 28: a slot's episode return is its engagement's team return, also for a defender that
+    died early (ending the slot at its death, reward 0 afterwards, let a dying defender escape the
+    HVU's later losses: PPO learned to lose defenders). Dead critic rows keep the global state."""
+    b = 3
+    venv = HVUDefenseVecEnv(b, mode="P0", reward="conditional_survival", critic_state=critic_state, **FIGHT)
+    venv.seed(3)
+    venv.reset()
+    d = venv.config.obs.obs_dim
+    rng = np.random.default_rng(0)
+    slot_ret = np.zeros(b * M)
+    team_ret = np.zeros(b)
+    core_reward = venv._core.decide
+    seen = {}
+
+    def decide(a, view="defenders"):
+        res = core_reward(a, view=view)
+        seen["team"] = res.reward.numpy().copy()
+        return res
+
+    venv._core.decide = decide
+    ended = np.zeros(b, bool)
+    deaths = 0
+    for _ in range(20):  # t_f = 10 s: 20 decisions, one episode each
+        obs, rew, done, _ = venv.step(rng.uniform(-1.2, 1.2, (b * M, 3)).astype(np.float32))
+        st = venv.simulator.state
+        slot_ret += np.where(np.repeat(ended, M), 0.0, rew)
+        team_ret += np.where(ended, 0.0, seen["team"])
+        newly = done.reshape(b, M)
+        assert np.all(newly == newly[:, :1])  # the slots of an engagement end together
+        if not newly[:, 0].all():
+            alive = st.defender_alive.reshape(-1).numpy()
+            deaths += int((~alive).sum())
+            if critic_state and (~alive).any():  # a dead row: own columns zero, the state and the id kept
+                rows = obs[~alive]
+                assert not rows[:, :d].any() and rows[:, d:].any()
+        ended |= newly[:, 0]
+    assert ended.all() and deaths > 0
+    np.testing.assert_allclose(slot_ret, np.repeat(team_ret, M), atol=1e-5)
 
 
 def test_termination_is_not_truncation():
