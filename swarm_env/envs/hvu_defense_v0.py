@@ -106,7 +106,7 @@ max_cycles=None, obs_clip=10.0, device="cpu", dtype=torch.float32, compile=None,
 * ``strict``: reject actions of departed agents (``ValueError``) and a step after the end
   (``RuntimeError``) instead of ignoring them. Default False.
 * ``keep_dead``: keep destroyed (P0) and dropped (P3) defenders in ``agents`` until the episode ends,
-  with zero observations and reward 0, their actions dropped (the environment inside
+  with zero observations and the team reward, their actions dropped (the environment inside
   :class:`swarm_env.envs.wrappers.KeepDeadDefenders`), for learners with a fixed set of agents per
   episode (skrl's IPPO / MAPPO, AgileRL). Default False: the dead leave ``agents`` (PettingZoo's rule).
 * ``action_repeat``: physics steps per decision (default ``round(0.5 / dt)``).
@@ -309,7 +309,7 @@ def parallel_env(*, keep_dead: bool = False, **kwargs: Any):
     """The native ParallelEnv (keyword arguments: see the module docstring).
 
     ``keep_dead=True``: destroyed (P0) or dropped (P3) defenders stay in ``agents`` until the episode
-    ends, observing zeros with reward 0, their actions dropped (:class:`swarm_env.envs.wrappers.KeepDeadDefenders`
+    ends, observing zeros with the team reward, their actions dropped (:class:`swarm_env.envs.wrappers.KeepDeadDefenders`
     around the environment): for learners that assume a fixed set of agents per episode (skrl's IPPO /
     MAPPO, AgileRL; docs/rl-libraries.md).
     """

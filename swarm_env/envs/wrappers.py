@@ -3,8 +3,11 @@
 :class:`KeepDeadDefenders` is death masking (SuperSuit's ``black_death``, done here so that users of
 AgileRL, whose IPPO feeds the NaN placeholders of departed agents into its loss, and of any learner
 with fixed-size per-agent buffers, need nothing beyond this package): a destroyed defender stays in
-``agents`` until the episode ends, observes zeros, receives reward 0, and its actions are dropped;
-at the end every agent is terminated or truncated as the environment says (the dead: terminated).
+``agents`` until the episode ends, observes zeros, receives the team reward (the reward every living
+defender receives), and its actions are dropped; at the end every agent is terminated or truncated
+as the environment says (the dead: terminated). The team reward, not 0: with 0 a defender's return
+stops at its death, so dying escapes the HVU's later losses and a learner is paid to lose
+defenders (issue 28; the SB3 VecEnv's slots follow the same rule).
 The simulation is unchanged: the defender is dead in the simulator all the same.
 
     from swarm_env import parallel_env
@@ -45,7 +48,8 @@ class KeepDeadDefenders(BaseParallelWrapper):
         over = not self.env.agents
         out_obs = {a: obs[a] if a in obs else np.zeros(self.observation_space(a).shape, np.float32)
                    for a in self.agents}
-        out_rew = {a: float(rew.get(a, 0.0)) for a in self.agents}
+        team = float(next(iter(rew.values()), 0.0))  # one team reward, the same for every living defender
+        out_rew = dict.fromkeys(self.agents, team)
         # a death mid-episode is not reported; at the end the dead are terminated, the others as the env says
         out_term = {a: over and bool(term.get(a, True)) for a in self.agents}
         out_trunc = {a: over and bool(trunc.get(a, False)) and not out_term[a] for a in self.agents}

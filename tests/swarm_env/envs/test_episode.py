@@ -139,7 +139,7 @@ def test_vecenv_conditional_observations_show_the_hvu_alive_and_critic_sees_c():
     seen_c = []
     for _ in range(env.config.n_decisions):
         obs, _, _, _ = env.step(rng.uniform(-1, 1, (env.num_envs, 3)).astype(np.float32))
-        live = np.abs(obs).sum(-1) > 0
+        live = np.abs(obs[:, : spec.obs_dim]).sum(-1) > 0  # a dead defender's own columns are zeros
         assert np.all(obs[live, hvu_col] == 1.0)  # the actor's view: the HVU alive
         seen_c.append(obs[live, spec.obs_dim].min())  # the critic's hvu slot: C(t)
     assert min(seen_c) < 0.99

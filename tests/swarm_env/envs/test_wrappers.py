@@ -12,27 +12,32 @@ from swarm_env.envs.wrappers import KeepDeadDefenders
 LETHAL = dict(mode="P0", t_final=10.0, lambda_a=3.0, lambda_d=1.0, attacker_distance=14.0)
 
 
-def test_dead_defenders_stay_until_the_end_with_zero_observation_and_reward() -> None:
+def test_dead_defenders_stay_until_the_end_with_zero_observation_and_the_team_reward() -> None:
     env = KeepDeadDefenders(parallel_env(**LETHAL))
     obs, _ = env.reset(seed=0)
     everyone = list(env.possible_agents)
     assert env.agents == everyone
     rng = np.random.default_rng(0)
-    seen_dead, steps = False, 0
+    seen_dead, seen_team, steps = False, False, 0
     while env.agents:
         dead = [a for a in everyone if a not in env.unwrapped.agents]
         obs, rew, term, trunc, _ = env.step({a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.agents})
         steps += 1
         assert set(obs) == set(rew) == set(term) == set(trunc) == set(everyone)
+        team = rew[everyone[0]]
+        assert all(rew[a] == team for a in everyone)  # the team reward, the dead included (issue 28)
         for a in dead:
             seen_dead = True
-            assert not obs[a].any() and rew[a] == 0.0
+            assert not obs[a].any()
+        if dead and team != 0.0:
+            seen_team = True
         if env.agents:
             assert not any(term.values()) and not any(trunc.values())
         else:  # the end: every agent is told, each exactly once
             assert all(term[a] or trunc[a] for a in everyone)
             assert all(term[a] and not trunc[a] for a in dead)
     assert seen_dead, "no defender died: the test did not test death masking"
+    assert seen_team, "no team reward reached a dead defender: the test did not test it"
     assert env.step({}) == ({}, {}, {}, {}, {})
     with pytest.raises(ValueError, match="not in this episode"):
         env.reset(seed=1)
