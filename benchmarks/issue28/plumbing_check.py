@@ -15,7 +15,9 @@ rollout, and checks against SB3's rollout buffer, slot by slot:
    V(terminal observation) added exactly when the end is a truncation (t_f);
 5. after a defender's death its slot is not done before the engagement ends and still receives
    the team reward (before the fix of issue 28 the slot was done at the death and received 0
-   afterwards: a defender that died escaped the HVU's later losses; check 5 printed how much).
+   afterwards: a defender that died escaped the HVU's later losses; check 5 printed how much);
+6. (printed) the discounted return-to-go a living defender's slot is credited with, for defenders
+   that go on to die and for those that survive, under the old slot rule and the team's.
 
     python benchmarks/issue28/plumbing_check.py [--config ppo_mappo_small] [--n-envs 4] [--n-steps 240]
 
@@ -191,6 +193,35 @@ def main(argv: list[str] | None = None) -> int:
           bool(np.allclose(miss, got, atol=1e-6)),
           "the slot's return stops at its death (a defender that dies escapes the HVU's later losses)"
           if not np.allclose(miss, got, atol=1e-6) else "")
+    # 6. the incentive: the discounted return-to-go credited to a living defender's slot, split by
+    # whether that defender dies before its engagement ends, under the slot rule before the fix
+    # (the team reward while the defender lives) and the team's (the rule now)
+    B = args.n_envs
+    team_r = np.stack([r["team_reward"] for r in rec])            # (T, B)
+    alive = np.stack([r["alive0"].numpy() for r in rec])           # (T, B, M) alive at the decision
+    ended = np.stack([r["ended"] for r in rec])                    # (T, B)
+    g_team = np.zeros((T, B))
+    g_old = np.zeros((T, B, m))
+    complete = np.zeros((T, B), bool)                              # the engagement ends inside the rollout
+    dies = np.zeros((T, B, m), bool)                               # dies before its engagement ends
+    nxt_t, nxt_o, fin, dd = np.zeros(B), np.zeros((B, m)), np.zeros(B, bool), np.zeros((B, m), bool)
+    for t in range(T - 1, -1, -1):
+        died_t = np.asarray(rec[t]["died"], bool)
+        e = ended[t]
+        nxt_t = np.where(e, 0.0, nxt_t)
+        nxt_o = np.where(e[:, None], 0.0, nxt_o)
+        fin = np.where(e, True, fin)
+        dd = np.where(e[:, None], False, dd) | died_t
+        g_team[t] = team_r[t] + gamma * nxt_t
+        g_old[t] = np.where(alive[t], team_r[t][:, None] + gamma * nxt_o, 0.0)
+        complete[t], dies[t] = fin, dd
+        nxt_t, nxt_o = g_team[t], g_old[t]
+    use = alive & complete[..., None]
+    gt = np.broadcast_to(g_team[..., None], use.shape)
+    for name, g in (("slot rule before the fix (team reward while alive)", g_old), ("team return (the rule now)", gt)):
+        a, b_ = g[use & dies], g[use & ~dies]
+        print(f"INFO  discounted return-to-go, {name}: defenders that will die {a.mean():+.3f} (n={a.size}), "
+              f"that survive {b_.mean():+.3f} (n={b_.size})")
     del lp
     return 1 if failures else 0
 
