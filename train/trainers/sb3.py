@@ -75,7 +75,7 @@ from ..runs import (
 )
 from .selection import Candidates, candidate_controller, copy_candidate, select_policy
 
-__all__ = ["AnchorPenalty", "AtEachStep", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "pretrain", "train_sb3", "zero_action_layer"]
+__all__ = ["AnchorPenalty", "AtEachStep", "ResidualVecEnv", "TeacherLabels", "ValueNormUpdate", "build_model", "observed_state", "pretrain", "train_sb3", "zero_action_layer"]
 
 
 # -- the run's files (atomic; the ones read back cannot run code) ------------------------------------
@@ -293,6 +293,22 @@ class ValueNormUpdate(BaseCallback):
         self.model.policy.value_net.update(self.model.rollout_buffer.returns)
 
 
+# -- what a controller beside the policy sees ---------------------------------------------------------
+def observed_state(venv):
+    """The simulator's state as the policy observes it (:func:`swarm_env.envs.episode.policy_view`):
+    with a conditional P0 reward the simulator still draws the HVU's loss, but the engagement goes
+    on as the world conditioned on its survival and the policy's observation shows the HVU alive.
+    A controller acting or labelling beside the policy (the residual's base, a teacher) must see
+    that same state: on the raw state it saw the HVU destroyed (``hvu_q = 0``, a state the DAgger
+    student never met in its own P0 rollouts, which stop at the HVU's loss) and its actions there
+    were labels for observations that show the HVU alive (issue 28)."""
+    from swarm_env.envs.episode import policy_view
+
+    while hasattr(venv, "venv"):
+        venv = venv.venv
+    return policy_view(venv.simulator.state, venv.config.hvu_conditional)
+
+
 # -- controllers on a de-synchronised batch ---------------------------------------------------------
 class AtEachStep:
     """Calls a controller on the VecEnv's batch whose engagements are at different steps.
@@ -346,6 +362,7 @@ class TeacherLabels(VecEnvWrapper):
         from agents import resolve_controller
 
         self.sim = venv.simulator
+        self.raw = venv
         self.teacher = AtEachStep(resolve_controller(teacher, self.sim.scenario))
         self.residual = residual
         self._u_max = self.sim.scenario.defender_max_accel
@@ -353,7 +370,7 @@ class TeacherLabels(VecEnvWrapper):
 
     def label(self) -> np.ndarray:
         with torch.no_grad():  # a trained teacher (the DAgger student) is a torch module
-            a = (self.teacher(self.sim.state) / self._u_max).clamp(-1, 1).to(torch.float32)
+            a = (self.teacher(observed_state(self.raw)) / self._u_max).clamp(-1, 1).to(torch.float32)
         act = a.reshape(self.num_envs, -1).numpy()
         return act - self.residual.base_actions() if self.residual is not None else act
 
@@ -454,8 +471,9 @@ class ResidualVecEnv(VecEnvWrapper):
     """Adds a heuristic's action to the policy's: ``a_env = clip(a_policy + u_base / u_max, -1, 1)``.
 
     Wraps the batched :class:`~swarm_env.envs.vec_env.HVUDefenseVecEnv` directly; the base
-    controller sees the simulator's state at the decision (exactly as
-    :class:`agents.policy.PolicyController` does at evaluation).
+    controller sees the simulator's state at the decision as the policy observes it
+    (:func:`observed_state`: with a conditional P0 reward the HVU alive), which is what
+    :class:`agents.policy.PolicyController` gives it at evaluation while the HVU lives.
     """
 
     def __init__(self, venv, base: str) -> None:
@@ -469,7 +487,7 @@ class ResidualVecEnv(VecEnvWrapper):
 
     def base_actions(self):
         with torch.no_grad():
-            u = self.base(self.sim.state) / self._u_max
+            u = self.base(observed_state(self.raw)) / self._u_max
         return u.reshape(self.num_envs, -1).to(torch.float32).numpy()
 
     def reset(self):
@@ -593,7 +611,7 @@ def pretrain(model, venv, cfg: TrainConfig) -> dict[str, float]:
     for _ in range(p.decisions):
         st = sim.state
         with torch.no_grad():  # a trained expert (the DAgger student) is a torch module
-            a = (expert(st) / u_max).clamp(-1, 1).to(torch.float32)
+            a = (expert(observed_state(raw)) / u_max).clamp(-1, 1).to(torch.float32)
         act = a.reshape(venv.num_envs, -1).numpy()
         if residual is not None:  # the policy's part of the expert's action
             act = act - residual.base_actions()

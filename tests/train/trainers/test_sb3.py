@@ -175,6 +175,58 @@ def test_pretrain_and_teacher_labels_take_a_torch_module_expert(monkeypatch):
         venv.close()
 
 
+def test_base_teacher_and_expert_see_the_hvu_as_the_policy_does(monkeypatch):
+    """Issue 28: with a conditional P0 reward the simulator draws the HVU's loss but the episode goes
+    on with the HVU shown alive to the policy; the residual's base, the anchor's teacher and the
+    cloned expert must see that state too (they saw hvu_q = 0: the DAgger student's actions on a
+    state it never met, as labels for observations showing the HVU alive)."""
+    import agents
+    from train.trainers.sb3 import TeacherLabels, _find, _make_env, build_model, pretrain
+
+    seen: list[float] = []
+
+    class Spy:
+        def __init__(self, scenario):
+            self.g = real("greedy", scenario)
+
+        def __call__(self, state):
+            seen.append(float(state.hvu_q.min()))
+            return self.g(state)
+
+    real = agents.resolve_controller
+    monkeypatch.setattr(agents, "resolve_controller",
+                        lambda spec, sc=None: Spy(sc) if spec == "spy" else real(spec, sc))
+    lethal = {"t_final": 5.0, "attacker_distance": 6.0, "lambda_a": 2.0}
+    cfg = load_train_config({**TINY, "scenario_overrides": lethal, "policy": {"residual": "spy"},
+                             "env": {"mode": "P0", "reward": "conditional_survival"},
+                             "pretrain": {"controller": "spy", "decisions": 10, "epochs": 1},
+                             "anchor": {"controller": "spy"}})
+    venv = _make_env(cfg)
+    try:
+        model = build_model(cfg, venv, None)
+        raw = venv
+        while hasattr(raw, "venv"):
+            raw = raw.venv
+        hvu_lost = []
+        labels = _find(venv, TeacherLabels)
+        orig = raw.step_wait
+
+        def step_wait():
+            out = orig()
+            hvu_lost.append(not bool(raw.simulator.state.hvu_alive.all()))
+            return out
+
+        raw.step_wait = step_wait
+        pretrain(model, venv, cfg)
+        venv.reset()
+        for _ in range(10):
+            venv.step(np.zeros((venv.num_envs, 3), np.float32))
+        assert any(hvu_lost), "the HVU was never destroyed in the simulator: the test tests nothing"
+        assert labels.labels and seen and min(seen) == 1.0
+    finally:
+        venv.close()
+
+
 def test_residual_policy_adds_the_heuristic_action():
     import numpy as np
     from gymnasium import spaces
