@@ -18,6 +18,13 @@ every step size, paired) is evaluated at theta + eps * d for each eps of ``--eps
 independent half-batches give the direction's cosine (its noise).
 
     python benchmarks/issue28/pg_direction.py --config ppo_shared_small --set env.mode=P2
+    python benchmarks/issue28/pg_direction.py --config ppo_finetune_student_small --pretrain \
+        --set pretrain.controller=runs/dagger_mpc_early_small/policy.pt --set anchor=null --engagements 64
+
+With ``--pretrain`` the start is the behaviour-cloned policy (its action layer is not zero, so
+every layer has a gradient; the directions are still those of the action layer's parameters). The
+clone is fitted on ``pretrain.decisions`` decisions of the ``--engagements`` engagements: keep the
+config's 240 decisions (whole episodes), or the clone never sees the end of an engagement.
 """
 
 from __future__ import annotations
@@ -37,10 +44,12 @@ def main() -> None:
     ap.add_argument("--eval-engagements", type=int, default=128)
     ap.add_argument("--eps", default="0.05,0.1,0.2")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pretrain", action="store_true",
+                    help="behaviour-clone the config's pretrain.controller first (the fine-tuning start)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     from train.config import load_train_config
-    from train.trainers.sb3 import _make_env, build_model
+    from train.trainers.sb3 import _make_env, build_model, pretrain
 
     cfg = load_train_config(a.config, [f"n_envs={a.engagements}", *a.set])
     venv = _make_env(cfg)
@@ -49,6 +58,9 @@ def main() -> None:
     while hasattr(raw, "venv"):
         raw = raw.venv
     m, n_dec, mode = raw.n_defenders, raw.config.n_decisions, raw.config.mode
+    if a.pretrain:
+        info = pretrain(model, venv, cfg)
+        print(f"behaviour cloning: {info}")
     gamma = float(model.gamma)
     pol = model.policy
     t0 = time.perf_counter()
@@ -56,17 +68,19 @@ def main() -> None:
     obs = venv.reset()
     obs_l, A, R, ALIVE = [], [], [], []
     sim = raw.simulator
+    over = np.zeros(a.engagements * m, bool)  # the slot's engagement ended (then it auto-resets: left out)
     for _ in range(n_dec):
-        ALIVE.append(sim.state.defender_alive.reshape(-1).numpy().copy() if mode in ("P0", "P3")
-                     else np.ones(a.engagements * m, bool))
+        ALIVE.append((sim.state.defender_alive.reshape(-1).numpy().copy() if mode in ("P0", "P3")
+                      else np.ones(a.engagements * m, bool)) & ~over)
         with torch.no_grad():
             act, _, _ = pol(torch.as_tensor(obs))
         act = act.numpy()
         obs_l.append(obs)
         A.append(act)
         obs, rew, done, _ = venv.step(np.clip(act, -1, 1))
-        R.append(rew)
-    assert done.all(), "one whole episode per engagement (P0 with the conditional reward or P2: ends at t_f)"
+        R.append(np.where(over, 0.0, rew))
+        over |= done
+    assert over.all(), "one whole episode per engagement within n_decisions"
     R, ALIVE = np.stack(R), np.stack(ALIVE)  # (T, slots): every slot the team reward
     print(f"rollout: {a.engagements} engagements x {n_dec} decisions in {time.perf_counter() - t0:.0f} s; "
           f"stochastic mean return {R.sum(0).mean():+.4f}")
@@ -76,7 +90,7 @@ def main() -> None:
         nxt = np.zeros(R.shape[1])
         for t in range(len(R) - 1, -1, -1):
             r = R[t] * ALIVE[t] if slot_rule else R[t]
-            nxt = np.where(ALIVE[t] | ~slot_rule, r + g * nxt, 0.0)
+            nxt = np.where(ALIVE[t] | ~slot_rule, r + g * nxt, 0.0)  # after the end R is 0
             out[t] = nxt
         return out
 
@@ -113,11 +127,13 @@ def main() -> None:
         venv.seed(a.seed + 10_000)
         ob = venv.reset()
         tot = np.zeros(raw.num_envs)
+        done_ = np.zeros(raw.num_envs, bool)
         for _ in range(n_dec):
             with torch.no_grad():
                 act = pol.get_distribution(torch.as_tensor(ob)).distribution.mean.numpy()
-            ob, rew, _, _ = venv.step(np.clip(act, -1, 1))
-            tot += rew
+            ob, rew, done, _ = venv.step(np.clip(act, -1, 1))
+            tot += np.where(done_, 0.0, rew)
+            done_ |= done
         return float(tot.reshape(-1, m)[:, 0][: a.eval_engagements].mean())
 
     rules = [("team, gamma=1", 1.0, False), (f"team, gamma={gamma}", gamma, False)]
