@@ -3,12 +3,15 @@
 # runs/opt_small_early`, then `swarm train --config dagger_mpc_early_small --out runs/dagger_mpc_early_small`.
 # The SB3 policy (per-defender actor, centralised critic) is initialised by behaviour cloning of the
 # student's actions on the training layouts (pretrain:), evaluated at timestep 0 (the log's first
-# row), and fine-tuned by PPO with a BC penalty to the student that decays to 0 over 400 k timesteps
-# (anchor:); the run folder loads the final policy unless an earlier one (timestep 0 included) is
-# better on paired validation draws (select:).
-# Measured (docs/learning.md, 2e5 timesteps, seed 0): the clone is level with the student on 20 held-out
-# layouts x 50 (0.887 vs 0.918, -0.031 [-0.067, +0.005]); PPO at these settings then collapses it to 0.000
-# by 1e5 timesteps; model selection keeps timestep 0.
+# row), and fine-tuned by PPO; the run folder loads the final policy unless an earlier one
+# (timestep 0 included) is better on paired validation draws (select:).
+# No BC anchor (anchor:): measured (docs/learning.md, seed 0), the anchor's BC steps collapse the
+# policy to 0.00 by 5e4 timesteps (with or without the anchor labels recorded), while without them
+# PPO takes the clone from 0.414 to 0.916 on 20 held-out layouts x 50 at 50,240 timesteps (level
+# with the student, -0.003 [-0.025, +0.019]) and 0.830 at 102,400. That run was this file's
+# previous version with `--set anchor=null --set total_timesteps=1e5 --set eval.freq=5e4 --set
+# select.layouts=16 --set select.runs=8`; the 1e5 budget and 2.5e4 candidates here (the peak came
+# at 5e4) are not measured as written.
 name: ppo_finetune_student_small
 scenario: small_20v5
 layout: shared
@@ -30,7 +33,6 @@ policy:
   activation: tanh
   log_std_init: -2.5
 pretrain: {controller: runs/dagger_mpc_early_small, decisions: 240, epochs: 30, batch_size: 1024, lr: 1e-3}
-anchor: {controller: runs/dagger_mpc_early_small, coef: 1.0, decay_timesteps: 4e5, epochs: 1, batch_size: 2048}
 env:
   mode: P0
   reward: conditional_survival
@@ -39,10 +41,10 @@ env:
   k_attackers: 8
   k_defenders: 4
 n_envs: 64
-total_timesteps: 1e6
+total_timesteps: 1e5
 seed: 0
 normalize: {obs: false, reward: false}
-eval: {freq: 2e5, episodes: 100, mode: P0, layout_seed: 0}
+eval: {freq: 2.5e4, episodes: 100, mode: P0, layout_seed: 0}
 select: {layouts: 32, runs: 16}
-checkpoint: {freq: 2e5, keep: 6}
+checkpoint: {freq: 2.5e4, keep: 6}
 torch_threads: 1
