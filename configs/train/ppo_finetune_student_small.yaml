@@ -8,7 +8,9 @@
 # No BC anchor (anchor:): measured (docs/learning.md, seed 0), the anchor's BC steps collapse the
 # policy to 0.00 by 5e4 timesteps (with or without the anchor labels recorded), while without them
 # PPO takes the clone from 0.414 to 0.916 on 20 held-out layouts x 50 at 50,240 timesteps (level
-# with the student, -0.003 [-0.025, +0.019]) and 0.830 at 102,400. That run was this file's
+# with the student, -0.003 [-0.025, +0.019]) and 0.830 at 102,400 (seed 0); seed 1 without the
+# anchor crashed in one update at 5e4 (validation 0.69 -> 0.19; selection kept the step before).
+# That seed-0 run was this file's
 # previous version with `--set anchor=null --set total_timesteps=1e5 --set eval.freq=5e4 --set
 # select.layouts=16 --set select.runs=8`; the 1e5 budget and 2.5e4 candidates here (the peak came
 # at 5e4) are not measured as written.
