@@ -111,21 +111,32 @@ def plot_plan_strength(rows: list[dict[str, Any]], path: str | Path, title: str)
 
 # -- plans flown in P0 on common draws: paired comparisons (issue 26) ----------------------------
 def fly_p0(trajectory, scenario: Scenario, runs: int, seed: int, layout_seed: int = 0,
-           attacker_layouts: list[int] | None = None, dtype: torch.dtype = torch.float32) -> np.ndarray:
+           attacker_layouts: list[int] | None = None, dtype: torch.dtype = torch.float32,
+           positions: tuple[torch.Tensor, torch.Tensor] | None = None) -> np.ndarray:
     """(L * runs,) bool: the HVU alive at t_f in each P0 realisation of an open-loop plan.
 
     Realisation ``l * runs + r`` starts from attacker layout l (``attacker_layouts``, default the
     one layout of ``layout_seed``) against ``layout_seed``'s defenders, and its draws are keyed by
     ``(seed, l * runs + r)``: two plans flown with the same arguments see the same draws (common
-    random numbers), so their difference is paired.
+    random numbers), so their difference is paired. ``positions`` (attackers (N, 3), defenders
+    (M, 3)): one given initial state instead of the seeded layouts (a task draw's,
+    :meth:`~swarm_env.sim.tasks.TaskDraw.layout`).
     """
     from swarm_env import Simulator, layout_set
 
     sc = scenario.replace(mode="P0")
-    layouts = [layout_seed] if attacker_layouts is None else list(attacker_layouts)
-    att, dfd = layout_set(sc, layout_seed, layouts, runs, dtype=dtype)
+    if positions is not None:
+        if attacker_layouts is not None:
+            raise ValueError("fly_p0: give positions or attacker_layouts, not both")
+        layouts = [None]
+        att, dfd = positions[0].to(dtype).expand(runs, -1, -1), positions[1].to(dtype)
+        where = "the task draw's defenders: fly it on the draw it was made for"
+    else:
+        layouts = [layout_seed] if attacker_layouts is None else list(attacker_layouts)
+        att, dfd = layout_set(sc, layout_seed, layouts, runs, dtype=dtype)
+        where = f"layout {layout_seed}'s defenders: fly it on its own layout seed"
     if not np.allclose(trajectory.initial_position.numpy(), dfd.double().numpy(), atol=1e-6):
-        raise ValueError(f"the plan starts elsewhere than layout {layout_seed}'s defenders: fly it on its own layout seed")
+        raise ValueError(f"the plan starts elsewhere than {where}")
     sim = Simulator(sc, batch_size=len(layouts) * runs, seed=seed, dtype=dtype)
     sim.reset(attacker_pos=att, defender_pos=dfd)
     grid = trajectory.on_grid(sc.dt, sc.n_steps).to(dtype)
@@ -167,4 +178,55 @@ def paired_markdown(summary: dict[str, Any], reference: list[str]) -> str:
         a, b = k.split(" - ")
         if b in reference or a in reference:
             L.append(f"| {k} | {r['mean']:+.3f} [{r['lo']:+.3f}, {r['hi']:+.3f}] |")
+    return "\n".join(L)
+
+
+def plan_compute(path: str | Path) -> dict[str, Any] | None:
+    """The compute of the ``swarm optimize`` run that wrote the plan file ``path``, read from the
+    ``results.json`` beside it (None when there is none): ``wall_s``, ``iterations`` (Adam
+    iterations over every start), ``rollouts`` (deterministic rollouts, or in mode P0 the P0
+    realisations of the objective: its evaluations x its sample), ``validation_runs`` (P0 runs
+    of the iterates' validation, from ``p0_selection.json``). A plan started from another
+    plan (``--starts init``) counts its own run only."""
+    import json
+
+    folder = Path(path).parent
+    res = folder / "results.json"
+    if not res.exists():
+        return None
+    r = json.loads(res.read_text())
+    cfg = {}
+    cfg_file = folder / "config.yaml"
+    if cfg_file.exists():
+        import yaml
+
+        cfg = (yaml.safe_load(cfg_file.read_text()) or {}).get("optimize", {})
+    p0_runs = int(cfg.get("p0_runs", 0)) if r.get("mode") == "P0" else 1
+    sel = folder / "p0_selection.json"
+    val = sum(int(row["p0_runs"]) for row in json.loads(sel.read_text())["rows"]) if sel.exists() else 0
+    return dict(wall_s=float(r["wall_s"]), iterations=int(sum(s["iterations"] for s in r.get("starts", []))),
+                rollouts=int(r["n_rollouts"]) * p0_runs, validation_runs=val, mode=r.get("mode"),
+                init=cfg.get("init"))
+
+
+def best_plan_markdown(summary: dict[str, Any], compute: dict[str, dict[str, Any] | None]) -> str:
+    """Each plan's P0 survival, its paired difference to the best plan (the highest survival) with
+    the 95 % interval, and the compute of the run that made it (:func:`plan_compute`)."""
+    plans = summary["plans"]
+    best = max(plans, key=lambda n: plans[n]["survival"])
+    L = [f"| plan | P0 HVU survival [95 %] | minus the best ({best}) [95 %] | wall s | Adam iterations | "
+         "model rollouts / P0 realisations | P0 validation runs |", "|---|---|---|---|---|---|---|"]
+    for n, r in sorted(plans.items(), key=lambda kv: -kv[1]["survival"]):
+        if n == best:
+            diff = "0 (best)"
+        else:
+            d = summary["differences"].get(f"{n} - {best}")
+            if d is None:
+                d = summary["differences"][f"{best} - {n}"]
+                d = dict(mean=-d["mean"], lo=-d["hi"], hi=-d["lo"])
+            diff = f"{d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]"
+        c = compute.get(n)
+        cols = (f"{c['wall_s']:.0f} | {c['iterations']} | {c['rollouts']:,} | {c['validation_runs']:,}" if c
+                else "? | ? | ? | ?")
+        L.append(f"| {n} | {r['survival']:.3f} [{r['lo']:.3f}, {r['hi']:.3f}] | {diff} | {cols} |")
     return "\n".join(L)

@@ -186,6 +186,7 @@ class TrajectoryObjective:
                     objective=self.objective)
         if self.attacker_layouts is not None and self.attacker_layouts != [self.layout_seed]:
             info["attacker_layouts"] = list(self.attacker_layouts)
+        info.update(getattr(self, "plan_meta", None) or {})  # e.g. the task draw a plan is for
         info.update(meta)
         return BernsteinTrajectory(torch.as_tensor(self.control_points(x)), self.scenario.t_final, info)
 

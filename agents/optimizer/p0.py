@@ -133,10 +133,17 @@ class _P0Batch:
         self.base, self.runs, self.seed = base, int(runs), int(seed)
         self.dtype = base.dtype if dtype is None else dtype
         sc = base.scenario.replace(mode="P0")
-        layouts = list(base.attacker_layouts)
-        att, dfd = layout_set(sc, base.layout_seed, layouts, self.runs, dtype=self.dtype)
-        self.n_layouts = len(layouts)
-        self.sim = Simulator(sc, batch_size=len(layouts) * self.runs, seed=self.seed, dtype=self.dtype)
+        if base.attacker_layouts is None:  # an objective of given positions (a task draw's): those
+            if base.attacker_pos.shape[0] != 1:
+                raise ValueError("P0 validation and the P0 objective of given positions take one engagement's state")
+            att = base.attacker_pos.to(self.dtype).repeat(self.runs, 1, 1)
+            dfd = base.defender_pos[0].to(self.dtype)
+            self.n_layouts = 1
+        else:
+            layouts = list(base.attacker_layouts)
+            att, dfd = layout_set(sc, base.layout_seed, layouts, self.runs, dtype=self.dtype)
+            self.n_layouts = len(layouts)
+        self.sim = Simulator(sc, batch_size=self.n_layouts * self.runs, seed=self.seed, dtype=self.dtype)
         self.start = self.sim.reset(attacker_pos=att, defender_pos=dfd)
 
     def reseed(self, seed: int) -> None:

@@ -14,15 +14,16 @@ import torch
 
 from swarm_env import Scenario, load_scenario
 from swarm_env.sim.rng import training_layout_seeds
+from swarm_env.sim.tasks import Task, TaskDraw
 
 from ..bernstein import BernsteinTrajectory
 from .guesses import best_guess
 from .loop import AdamState, adam_iterations
-from .objective import OBJECTIVES, TrajectoryObjective, check_dtype
+from .objective import DTYPES, OBJECTIVES, TrajectoryObjective, check_dtype
 from .p0 import P0Objective, P0Validator
 
-__all__ = ["START_KINDS", "OptimizeConfig", "OptimizeResult", "TimeLimitReached", "build_objective", "init_free",
-           "load_checkpoint", "optimize_layouts", "optimize_trajectories", "save_checkpoint"]
+__all__ = ["START_KINDS", "OptimizeConfig", "OptimizeResult", "TimeLimitReached", "build_objective", "draw_objective",
+           "init_free", "load_checkpoint", "optimize_layouts", "optimize_trajectories", "save_checkpoint", "task_draw"]
 
 
 def optimize_layouts(scenario: Scenario | str, attacker_layouts: Sequence[int], *, mode: str = "P2",
@@ -105,18 +106,23 @@ class OptimizeConfig:
     p0_runs: int = 32  # mode P0: realisations per layout of the objective's sample
     p0_resample_every: int = 0  # mode P0: new draws every this many iterations (0: one fixed sample)
     init: str | None = None  # a trajectory file (swarm optimize's trajectory.npz): the "init" start
+    # a task draw instead of ``scenario`` / ``layout_seed``: {"suite": name, "data": the task's mapping}
+    # (a :class:`~swarm_env.sim.tasks.Task`), planned for its held-out draw number ``draw``
+    task: dict[str, Any] | None = None
+    draw: int = 0
 
     def __post_init__(self) -> None:
         self.starts = tuple(self.starts)
         ints = ("order", "layout_seed", "iters", "stationary_iters", "layouts", "checkpoint_every", "p0_select_every",
-                "p0_select_runs", "p0_screen_runs", "p0_finalists", "p0_runs", "p0_resample_every")
+                "p0_select_runs", "p0_screen_runs", "p0_finalists", "p0_runs", "p0_resample_every", "draw")
         for name in ints:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise ValueError(f"{name} must be an integer, got {v!r}")
         for name, lo in (("iters", 0), ("stationary_iters", 0), ("layout_seed", 0), ("layouts", 1),
                          ("checkpoint_every", 1), ("order", 3), ("p0_select_every", 0), ("p0_select_runs", 2),
-                         ("p0_screen_runs", 0), ("p0_finalists", 1), ("p0_runs", 2), ("p0_resample_every", 0)):
+                         ("p0_screen_runs", 0), ("p0_finalists", 1), ("p0_runs", 2), ("p0_resample_every", 0),
+                         ("draw", 0)):
             if getattr(self, name) < lo:
                 raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)!r}")
         for name in ("lr", "lr_final"):
@@ -143,6 +149,14 @@ class OptimizeConfig:
             raise ValueError("p0_screen_runs must be 0 (no screen) or >= 2 validation draws, got 1")
         if self.mode not in ("P0", "P1", "P2", "P3"):
             raise ValueError(f"mode must be P1, P2, P3 (autograd) or P0 (the Monte Carlo objective), got {self.mode!r}")
+        if self.task is not None:
+            if not (isinstance(self.task, dict) and isinstance(self.task.get("suite"), str)
+                    and isinstance(self.task.get("data"), dict)):
+                raise ValueError("task: expected {'suite': <suite name>, 'data': <the task's mapping>}, got "
+                                 f"{self.task!r}")
+            if self.layouts != 1 or self.overrides:
+                raise ValueError("task: a task draw is one engagement of the task's own scenario: use layouts=1 and "
+                                 "no scenario overrides (change the task in its suite instead)")
 
     def problem(self) -> dict[str, Any]:
         """The fields that define the problem and its iterates (what a checkpoint must match)."""
@@ -174,15 +188,48 @@ class OptimizeResult:
     selection: dict[str, Any] | None = None  # the P0 validation: rows, chosen, model_best (x, info)
 
 
+def task_draw(cfg: OptimizeConfig) -> TaskDraw:
+    """The task draw ``cfg`` plans for (``cfg.task`` set): the task's held-out draw ``cfg.draw``,
+    the draw :func:`train.benchmark.run_benchmark` evaluates as that task's draw ``cfg.draw``."""
+    if cfg.task is None:
+        raise ValueError("task_draw: this configuration names no task")
+    return Task(cfg.task["data"], suite=cfg.task["suite"]).heldout_draws(1, cfg.draw)[0]
+
+
+def draw_objective(draw: TaskDraw, mode: str, order: int, dtype: str = "float32", w_attackers: float | None = None,
+                   w_defenders: float = 0.0, objective: str = "log_hazard") -> TrajectoryObjective:
+    """The shared-plan objective of one task draw: its scenario from its initial state (the draw's
+    own layout, :meth:`TaskDraw.layout`, as the benchmark flies it)."""
+    from swarm_env import Simulator
+
+    sc = draw.scenario.replace(mode=mode)
+    att, dfd = draw.layout(torch.float64)
+    state = Simulator(sc, batch_size=1, seed=0, dtype=torch.float64).reset(attacker_pos=att, defender_pos=dfd)
+    obj = TrajectoryObjective.from_state(sc, state, mode, order, dtype=DTYPES[check_dtype(dtype)],
+                                         w_attackers=w_attackers, w_defenders=w_defenders, objective=objective,
+                                         shared=True)
+    obj.layout_seed = draw.layout_seed  # a label (the positions are the draw's, not this seed's layout)
+    obj.draw = draw
+    return obj
+
+
 def build_objective(cfg: OptimizeConfig) -> TrajectoryObjective | P0Objective:
-    """The objective ``cfg`` describes (robust over ``cfg.layouts`` attacker layouts when K > 1);
-    in mode P0 the :class:`P0Objective` on the geometry of the P2 objective."""
-    sc = load_scenario(cfg.scenario, **cfg.overrides)
-    layouts = None
-    if cfg.layouts > 1:  # the nominal layout and K - 1 sampled ones (never the held-out seeds)
-        layouts = [cfg.layout_seed, *training_layout_seeds(cfg.layouts - 1, offset=cfg.layout_seed)]
-    base = TrajectoryObjective(sc, "P2" if cfg.mode == "P0" else cfg.mode, cfg.layout_seed, cfg.order, cfg.dtype,
-                               cfg.w_attackers, cfg.w_defenders, cfg.objective, attacker_layouts=layouts, shared=True)
+    """The objective ``cfg`` describes (robust over ``cfg.layouts`` attacker layouts when K > 1; a
+    task draw's when ``cfg.task``); in mode P0 the :class:`P0Objective` on the geometry of the P2 objective."""
+    mode = "P2" if cfg.mode == "P0" else cfg.mode
+    if cfg.task is not None:
+        base = draw_objective(task_draw(cfg), mode, cfg.order, cfg.dtype, cfg.w_attackers, cfg.w_defenders,
+                              cfg.objective)
+        # what its plans are for (in every trajectory file): fly them with --task SUITE:TASK --draw K
+        base.plan_meta = dict(task=f"{cfg.task['suite']}:{cfg.task['data']['name']}", draw=cfg.draw,
+                              draw_label=base.draw.label)
+    else:
+        sc = load_scenario(cfg.scenario, **cfg.overrides)
+        layouts = None
+        if cfg.layouts > 1:  # the nominal layout and K - 1 sampled ones (never the held-out seeds)
+            layouts = [cfg.layout_seed, *training_layout_seeds(cfg.layouts - 1, offset=cfg.layout_seed)]
+        base = TrajectoryObjective(sc, mode, cfg.layout_seed, cfg.order, cfg.dtype, cfg.w_attackers, cfg.w_defenders,
+                                   cfg.objective, attacker_layouts=layouts, shared=True)
     if cfg.mode == "P0":
         return P0Objective(base, cfg.p0_runs, resample_every=cfg.p0_resample_every)
     return base
@@ -202,7 +249,7 @@ def init_free(obj: TrajectoryObjective | P0Objective, path: str | Path) -> np.nd
                          f"(order {obj.order}, {obj.scenario.n_defenders} defenders): use --order {c.shape[1] - 1}")
     if not np.allclose(c[:, :2], obj.fixed, atol=1e-6):
         raise ValueError(f"init: {path} starts elsewhere than this problem's defenders (layout seed "
-                         f"{obj.layout_seed}): optimise it with the layout seed it was made for")
+                         f"{obj.layout_seed}): optimise it with the layout seed (or --task/--draw) it was made for")
     return obj.projection(c[:, 2:].copy())
 
 

@@ -49,3 +49,29 @@ def test_paired_summary_pairs_the_draws_and_clusters_by_layout() -> None:
     c = paired_summary({"a": a, "b": b}, clusters=20)  # 20 layouts x 20 draws
     assert c["differences"]["a - b"]["mean"] == pytest.approx(d["mean"]) and c["differences"]["a - b"]["se"] != d["se"]
     assert "| a - b |" in paired_markdown(s, ["a"])
+
+
+def test_best_plan_table_differences_to_the_best_plan_with_the_runs_compute(tmp_path) -> None:
+    import json
+
+    from train.findings import best_plan_markdown, paired_summary, plan_compute
+
+    rng = np.random.default_rng(1)
+    a = rng.random(300) < 0.5
+    b = a | (rng.random(300) < 0.5)  # b survives wherever a does, and more: the best plan
+    s = paired_summary({"a": a, "b": b})
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps(dict(mode="P0", wall_s=12.5, n_rollouts=5,
+                                                      starts=[dict(iterations=3), dict(iterations=1)])))
+    (run / "config.yaml").write_text("optimize:\n  p0_runs: 16\n  init: x.npz\n")
+    (run / "p0_selection.json").write_text(json.dumps(dict(rows=[dict(p0_runs=10), dict(p0_runs=40)])))
+    c = plan_compute(run / "trajectory.npz")
+    assert c == dict(wall_s=12.5, iterations=4, rollouts=80, validation_runs=50, mode="P0", init="x.npz")
+    assert plan_compute(tmp_path / "elsewhere" / "t.npz") is None
+    md = best_plan_markdown(s, {"a": None, "b": c}).splitlines()
+    assert "minus the best (b)" in md[0]
+    assert md[2].startswith("| b |") and "0 (best)" in md[2] and "| 12 | 4 | 80 | 50 |" in md[2]
+    d = s["differences"]["a - b"]  # row minus column: a - b, the table's "a minus the best"
+    assert d["hi"] < 0 and md[3].startswith("| a |") and f"{d['mean']:+.3f} [{d['lo']:+.3f}, {d['hi']:+.3f}]" in md[3]
+    assert md[3].endswith("| ? | ? | ? | ? |")

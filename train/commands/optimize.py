@@ -45,7 +45,13 @@ _count2 = int_range(2, 10_000_000, "count")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", default="paper_100v25", help="scenario name or YAML path")
+    p.add_argument("--scenario", default=None, help="scenario name or YAML path (default paper_100v25)")
+    p.add_argument("--task", default=None, metavar="SUITE:TASK",
+                   help="plan for a benchmark task's held-out draw instead of --scenario / --layout-seed (e.g. "
+                        "paper_calibrated:paper_50v50; the draw's scenario and initial state as `swarm benchmark` "
+                        "builds them)")
+    p.add_argument("--draw", type=int_range(0, 1_000_000, "draw"), default=0,
+                   help="--task: which held-out draw (0: the first, the benchmark's draw 0; default 0)")
     p.add_argument("--mode", default="P2", choices=["P0", "P1", "P2", "P3"],
                    help="model optimised: P1/P2/P3 by autograd through the simulator, or P0 (E_P0[HVU survival] by "
                         "sample-average approximation with a pathwise + score-function gradient; start it from a P2 "
@@ -142,9 +148,10 @@ def write_figures(res, out: Path, title: str = "") -> dict[str, str]:
 
 def results_dict(res) -> dict[str, Any]:
     tr = res.trajectory
+    draw = getattr(_geometry_of(res.objective), "draw", None)
     return dict(
         scenario=res.objective.scenario.name, mode=res.objective.mode, order=tr.order,
-        layout_seed=res.objective.layout_seed,
+        layout_seed=res.objective.layout_seed, **({"task_draw": draw.to_dict()} if draw is not None else {}),
         objective_name=res.objective.objective, w_attackers=res.objective.w_attackers,
         layouts=res.objective.attacker_layouts,
         objective=res.info["objective"], hazard=res.info["hazard"], log10_hazard=res.info["log10_hazard"],
@@ -153,6 +160,29 @@ def results_dict(res) -> dict[str, Any]:
         max_abs_accel_control_point=tr.max_abs_accel_cp(), u_max=res.objective.scenario.defender_max_accel,
         wall_s=res.wall_s, n_rollouts=res.objective.n_evals, starts=res.starts, history=res.history,
     )
+
+
+def resolve_task(spec: str, draw: int = 0):
+    """``SUITE:TASK`` and a draw number -> (the ``OptimizeConfig.task`` mapping, the held-out
+    :class:`~swarm_env.sim.tasks.TaskDraw`): the suite read as ``swarm benchmark`` reads it, the
+    draw the one it evaluates as that task's draw ``draw``."""
+    from agents.optimizer import OptimizeConfig
+    from agents.optimizer.run import task_draw
+    from train.benchmark import load_suite
+
+    suite, sep, name = str(spec).partition(":")
+    if not sep or not suite or not name:
+        raise ValueError(f"--task: expected SUITE:TASK (e.g. paper_calibrated:paper_50v50), got {spec!r}")
+    cfg = load_suite(suite)
+    data = next((t for t in cfg.tasks if t.get("name") == name), None)
+    if data is None:
+        raise ValueError(f"--task: suite {cfg.name!r} has no task {name!r}; its tasks: {[t.get('name') for t in cfg.tasks]}")
+    task = {"suite": cfg.name, "data": dict(data)}
+    return task, task_draw(OptimizeConfig(task=task, draw=int(draw)))
+
+
+def _geometry_of(obj):
+    return getattr(obj, "base", obj)  # a P0 objective's geometry is its base's
 
 
 def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
@@ -164,7 +194,15 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    sc, overrides = load_scenario_set(args.scenario, args.set)  # validate early
+    task, draw = None, None
+    if getattr(args, "task", None):
+        if args.scenario is not None or args.set or args.layout_seed or max(1, int(args.layouts or 1)) > 1:
+            raise ValueError("--task: the task draw gives the scenario and the layout: drop --scenario, --set, "
+                             "--layout-seed and --layouts (change the task in its suite instead)")
+        task, draw = resolve_task(args.task, args.draw)
+        sc, overrides = draw.scenario, {}
+    else:
+        sc, overrides = load_scenario_set(args.scenario or "paper_100v25", args.set)  # validate early
     from train.evaluation import check_batch
 
     layouts = max(1, int(args.layouts or 1))
@@ -175,7 +213,7 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
         from train.limits import check_memory, tape_bytes
 
         check_memory(f"--p0-runs {args.p0_runs}", args.p0_runs * layouts, tape_bytes(sc), "the P0 sample's tape")
-    cfg = OptimizeConfig(scenario=args.scenario, mode=args.mode, order=args.order, layout_seed=args.layout_seed,
+    cfg = OptimizeConfig(scenario=sc.name if task else (args.scenario or "paper_100v25"), mode=args.mode, order=args.order, layout_seed=args.layout_seed,
                          iters=args.iters, stationary_iters=args.stationary_iters,
                          starts=tuple(s.strip() for s in args.starts.split(",") if s.strip()), lr=args.lr,
                          lr_final=args.lr_final, objective=args.objective, w_attackers=args.w_attackers,
@@ -183,10 +221,13 @@ def run_optimisation(args: argparse.Namespace, argv: list[str] | None = None):
                          checkpoint_every=args.checkpoint_every, time_limit=args.time_limit, overrides=overrides,
                          p0_select_every=args.p0_select_every, p0_select_runs=args.p0_select_runs,
                          p0_screen_runs=getattr(args, "p0_screen_runs", 0), p0_finalists=getattr(args, "p0_finalists", 3),
-                         p0_runs=args.p0_runs, p0_resample_every=args.p0_resample_every, init=args.init)
+                         p0_runs=args.p0_runs, p0_resample_every=args.p0_resample_every, init=args.init,
+                         task=task, draw=int(getattr(args, "draw", 0) or 0) if task else 0)
     out = Path(args.out)
     config = {"optimize": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
               "scenario": sc.to_dict()}
+    if draw is not None:
+        config["task_draw"] = draw.to_dict()
     if args.resume and not (out / "checkpoint.pt").exists():
         raise FileNotFoundError(f"--resume: {out} has no checkpoint.pt (nothing to resume): run without --resume to "
                                 "start afresh")

@@ -50,6 +50,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "scenario and layout) in P0 on common draws and write OUT/p0_plans.md and .json with "
                         "paired differences (the first plan is the reference)")
     p.add_argument("--scenario", default="small_20v5", help="--plans: the plans' scenario (default small_20v5)")
+    p.add_argument("--task", default=None, metavar="SUITE:TASK",
+                   help="--plans: the plans' benchmark task (instead of --scenario / --layout-seed): fly them on its "
+                        "held-out draw --draw, the plans made by `swarm optimize --task SUITE:TASK --draw K`")
+    p.add_argument("--draw", type=int, default=0, help="--plans --task: the held-out draw (default 0)")
     p.add_argument("--heldout-layouts", type=int, default=0,
                    help="--plans: also fly them on this many held-out attacker layouts x --draws runs")
     p.add_argument("--draws", type=int, default=50, help="--plans: P0 runs per held-out layout (default 50)")
@@ -290,7 +294,7 @@ def plans_study(args, out: Path) -> dict[str, Any]:
     from agents.bernstein import BernsteinTrajectory
     from swarm_env import load_scenario
     from swarm_env.sim.rng import heldout_layout_seeds
-    from train.findings import fly_p0, paired_markdown, paired_summary
+    from train.findings import best_plan_markdown, fly_p0, paired_markdown, paired_summary, plan_compute
     from train.runs import atomic_write_bytes, atomic_write_text, write_json
 
     plans = {}
@@ -299,7 +303,26 @@ def plans_study(args, out: Path) -> dict[str, Any]:
         if not sep or not name or not path:
             raise ValueError(f"--plans: expected NAME=PATH items, got {item!r}")
         plans[name] = Path(path)
-    sc = load_scenario(args.scenario)
+    positions, where, draw = None, f"--scenario {args.scenario} --layout-seed {args.layout_seed}", None
+    if getattr(args, "task", None):
+        import torch
+
+        from train.commands.optimize import resolve_task
+
+        if args.heldout_layouts:
+            raise ValueError("--task: a task draw is one engagement: drop --heldout-layouts (fly other draws with "
+                             "their own plans, --draw K)")
+        _task, draw = resolve_task(args.task, args.draw)
+        sc, positions = draw.scenario, draw.layout(torch.float32)
+        where = f"--task {args.task} --draw {args.draw}"
+        for name, path in plans.items():
+            meta = BernsteinTrajectory.load(path).meta
+            if (meta.get("task"), meta.get("draw")) != (f"{_task['suite']}:{draw.task}", int(args.draw)):
+                raise ValueError(f"--plans: {name} ({path}) was made for task {meta.get('task')!r} draw "
+                                 f"{meta.get('draw')!r}, not {args.task} draw {args.draw}: fly it with its own "
+                                 "--task/--draw")
+    else:
+        sc = load_scenario(args.scenario)
     cache = out / "p0_plans_cache"
     cache.mkdir(parents=True, exist_ok=True)
     sets = [("layout", None, args.runs)]
@@ -307,7 +330,9 @@ def plans_study(args, out: Path) -> dict[str, Any]:
         sets.append(("heldout", heldout_layout_seeds(args.heldout_layouts), args.draws))
     result: dict[str, Any] = dict(scenario=sc.name, layout_seed=args.layout_seed, seed=args.seed,
                                   plans={k: str(v) for k, v in plans.items()}, sets={})
-    md = [f"Plans flown in P0 by `swarm reproduce --plans ... --scenario {sc.name} --layout-seed {args.layout_seed} "
+    if draw is not None:
+        result.update(task=args.task, draw=int(args.draw), task_draw=draw.to_dict())
+    md = [f"Plans flown in P0 by `swarm reproduce --plans ... {where} "
           f"--runs {args.runs} --seed {args.seed}" + (f" --heldout-layouts {args.heldout_layouts} --draws {args.draws}"
                                                       if args.heldout_layouts else "") + "` (every plan on the same "
           "draws: paired differences).", ""]
@@ -318,17 +343,21 @@ def plans_study(args, out: Path) -> dict[str, Any]:
         md.append(f"| {name} | `{path}` | {meta.get('mode', '?')} | {meta.get('order', '?')} | "
                   f"{meta.get('iteration', '?')} | {chosen} |")
     md.append("")
+    compute = {name: plan_compute(path) for name, path in plans.items()}
+    result["compute"] = compute
     for label, layouts, runs in sets:
         outcomes = {}
         for name, path in plans.items():
             blob = path.read_bytes()
-            key = hashlib.sha256(blob + f"|{sc.name}|{args.layout_seed}|{layouts}|{runs}|{args.seed}".encode()).hexdigest()[:20]
+            ident = f"|{sc.name}|{args.layout_seed}|{layouts}|{runs}|{args.seed}" + (
+                f"|{args.task}|{args.draw}" if draw is not None else "")
+            key = hashlib.sha256(blob + ident.encode()).hexdigest()[:20]
             f = cache / f"{key}.npy"
             if f.exists():
                 outcomes[name] = np.load(f, allow_pickle=False)
             else:
                 traj = BernsteinTrajectory.load(path)
-                outcomes[name] = fly_p0(traj, sc, runs, args.seed, args.layout_seed, layouts)
+                outcomes[name] = fly_p0(traj, sc, runs, args.seed, args.layout_seed, layouts, positions=positions)
                 import io
 
                 buf = io.BytesIO()
@@ -336,10 +365,14 @@ def plans_study(args, out: Path) -> dict[str, Any]:
                 atomic_write_bytes(f, buf.getvalue())
         summ = paired_summary(outcomes, clusters=len(layouts) if layouts else 1)
         result["sets"][label] = summ
-        title = (f"Layout {args.layout_seed}, {runs} P0 runs (seed {args.seed})" if layouts is None else
+        title = (f"Task draw {draw.label} ({args.task} draw {args.draw}), {runs} P0 runs (seed {args.seed})"
+                 if draw is not None else
+                 f"Layout {args.layout_seed}, {runs} P0 runs (seed {args.seed})" if layouts is None else
                  f"{len(layouts)} held-out attacker layouts x {runs} runs (seed {args.seed}; intervals from the "
                  "per-layout mean differences)")
-        md += [f"### {title}", "", paired_markdown(summ, list(plans)[:1] + list(plans)[1:]), ""]
+        md += [f"### {title}", "", "Against the best plan, with the compute of the run that made each plan "
+               "(`results.json` beside the plan file; a run started from another plan counts its own compute only):",
+               "", best_plan_markdown(summ, compute), "", paired_markdown(summ, list(plans)[:1] + list(plans)[1:]), ""]
     write_json(out / "p0_plans.json", result)
     atomic_write_text(out / "p0_plans.md", "\n".join(md))
     return result
