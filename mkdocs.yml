@@ -94,6 +94,7 @@ nav:
       - Bernstein optimiser: optimizer.md
       - The paper's findings: findings.md
       - "Open-loop plans under P0": p0_plans.md
+      - "Which model to plan in (100 bodies)": which_model.md
   - Training:
       - Training defenders: training.md
       - Learning (SB3): learning.md
