@@ -26,3 +26,9 @@ run p3       --mode P3 --iters 20 --p0-select-every 0
 run p2_long  --mode P2 --iters 100 "${SEL[@]}"   # trajectory.npz: P0-selected; trajectory_model_best.npz: the long plan
 run p0       --mode P0 --starts init --init "$OUT/p2_early/trajectory.npz" --iters 20 --lr 0.05 --lr-final 0.01 \
              --p0-runs 32 --p0-resample-every 5 --p0-select-every 4 --p0-select-runs 400 --p0-screen-runs 100 --p0-finalists 3
+if [ "${EXTRA_P0:-0}" = 1 ]; then  # the task draw only (run there after the rows above): P0 from the P0-selected P2 plan
+  run p0_from_sel    --mode P0 --starts init --init "$OUT/p2_long/trajectory.npz" --iters 20 --lr 0.05 --lr-final 0.01 \
+                     --p0-runs 32 --p0-resample-every 5 --p0-select-every 4 --p0-select-runs 400 --p0-screen-runs 100 --p0-finalists 3
+  run p0_from_sel_64 --mode P0 --starts init --init "$OUT/p2_long/trajectory.npz" --iters 12 --lr 0.02 --lr-final 0.005 \
+                     --p0-runs 64 --p0-resample-every 4 --p0-select-every 3 --p0-select-runs 400 --p0-screen-runs 100 --p0-finalists 3
+fi
