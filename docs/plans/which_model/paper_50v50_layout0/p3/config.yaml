@@ -1,0 +1,66 @@
+optimize:
+  scenario: paper_50v50
+  mode: P3
+  order: 7
+  layout_seed: 0
+  iters: 20
+  stationary_iters: 10
+  starts:
+  - heuristic
+  - stationary
+  lr: 0.3
+  lr_final: 0.03
+  objective: log_hazard
+  w_attackers: null
+  w_defenders: 0.0
+  layouts: 1
+  dtype: float32
+  checkpoint_every: 5
+  time_limit: null
+  overrides: {}
+  p0_select_every: 0
+  p0_select_runs: 200
+  p0_screen_runs: 50
+  p0_finalists: 3
+  p0_runs: 32
+  p0_resample_every: 0
+  init: null
+scenario:
+  name: paper_50v50
+  mode: P2
+  n_attackers: 50
+  n_defenders: 50
+  alpha_cohesion: 0.5
+  d0: 1.0
+  d1: 6.0
+  alpha_repulsion: 6.0
+  s0: 3.0
+  k_leader: 5.0
+  damping: 5.0
+  attacker_max_accel: 10.0
+  r_min: 0.05
+  lambda_a: 0.05
+  sigma_a: 2.0
+  lambda_d: 0.05
+  sigma_d: 1.8181818181818181
+  defender_max_accel: 1.0
+  defender_max_speed: null
+  t_final: 60.0
+  dt: 0.05
+  survival_threshold: 0.5
+  hvu_pos:
+  - 0.0
+  - 0.0
+  - 0.0
+  attacker_distance: 40.0
+  attacker_spread: 10.0
+  attacker_direction:
+  - 1.0
+  - 0.0
+  - 0.0
+  defender_radius: 8.0
+  defender_cap_angle: 60.0
+  interaction: auto
+  kernel_tolerance: 1.0e-06
+  neighbor_skin: 1.0
+  compile_kernel: false
