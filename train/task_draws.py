@@ -45,7 +45,7 @@ def load_task(spec: str) -> Task:
     data, _ = read_config(suite, "suites", "suite")
     tasks = {t.get("name"): t for t in data.get("tasks") or [] if isinstance(t, dict)}
     if name not in tasks:
-        raise ValueError(f"dagger.task: {name!r} is not a task of suite {data.get('name')!r} ({sorted(map(str, tasks))})")
+        raise ValueError(f"task {spec!r}: {name!r} is not a task of suite {data.get('name')!r} ({sorted(map(str, tasks))})")
     return Task(tasks[name], suite=str(data.get("name", "suite")))
 
 

@@ -107,8 +107,8 @@ def test_cli_plans_a_task_draw_as_the_benchmark_does_and_reproduce_flies_it_only
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--task", "no_colon"], "expected SUITE:TASK"),
-    (["--task", "SUITE:nope"], "has no task 'nope'"),
+    (["--task", "no_colon"], "give SUITE:TASK"),
+    (["--task", "SUITE:nope"], "'nope' is not a task of suite"),
     (["--task", "SUITE:tiny", "--scenario", "small_20v5"], "drop --scenario"),
     (["--task", "SUITE:tiny", "--layout-seed", "3"], "drop --scenario, --set, --layout-seed"),
 ])

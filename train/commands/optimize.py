@@ -168,16 +168,10 @@ def resolve_task(spec: str, draw: int = 0):
     draw the one it evaluates as that task's draw ``draw``."""
     from agents.optimizer import OptimizeConfig
     from agents.optimizer.run import task_draw
-    from train.benchmark import load_suite
+    from train.task_draws import load_task
 
-    suite, sep, name = str(spec).partition(":")
-    if not sep or not suite or not name:
-        raise ValueError(f"--task: expected SUITE:TASK (e.g. paper_calibrated:paper_50v50), got {spec!r}")
-    cfg = load_suite(suite)
-    data = next((t for t in cfg.tasks if t.get("name") == name), None)
-    if data is None:
-        raise ValueError(f"--task: suite {cfg.name!r} has no task {name!r}; its tasks: {[t.get('name') for t in cfg.tasks]}")
-    task = {"suite": cfg.name, "data": dict(data)}
+    t = load_task(spec)  # the one reader of SUITE:TASK (the DAgger trainer's too)
+    task = {"suite": t.suite, "data": dict(t.data)}
     return task, task_draw(OptimizeConfig(task=task, draw=int(draw)))
 
 
