@@ -10,7 +10,8 @@ algo: dagger
 dagger:
   task: paper_calibrated:paper_50v50
   teacher: "mpc:draw_plan?replan_every=5&iters=3"
-  rounds: 4
+  rounds: 6             # the student still improved at round 4 (validation 0.51 -> 0.76 at round 5): rounds do not
+                        # depend on the total, so this trained as 4 rounds resumed with --set dagger.rounds=6
   runs: 64              # P0 engagements per round: 8 on each of 8 training draws
   layouts: 8            # training draws per round, cycled through a pool of 32
   layout_pool: 32
