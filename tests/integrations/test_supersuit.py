@@ -14,7 +14,9 @@ from . import LETHAL  # noqa: E402
 
 
 def _venv(n=2):
-    env = ss.black_death_v3(parallel_env(**LETHAL))
+    raw = parallel_env(**LETHAL)
+    raw.reset(seed=0)  # SuperSuit's SB3 wrapper cannot seed; later resets continue this stream (deterministic)
+    env = ss.black_death_v3(raw)
     return ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), n, num_cpus=0, base_class="stable_baselines3")
 
 
