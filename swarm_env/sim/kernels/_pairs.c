@@ -134,16 +134,7 @@ static int run_parallel(void *jobs, size_t size, int n, job_fn fn) {
 #define ERFC erfc_f32
 #define ERFC_EXP erfc_exp_f32
 #define LOG1P log1pf
-#include "_pairs_impl.h"
-#undef REAL
-#undef UINT
-#undef EXP_MASK
-#undef QUIET_BIT
-#undef SUF
-#undef SQRT
-#undef ERFC
-#undef ERFC_EXP
-#undef LOG1P
+#include "_pairs_impl.h"  /* undefines its parameters at its end */
 
 #define REAL double
 #define UINT uint64_t
@@ -154,13 +145,4 @@ static int run_parallel(void *jobs, size_t size, int n, job_fn fn) {
 #define ERFC erfc
 #define ERFC_EXP erfc_exp_f64
 #define LOG1P log1p
-#include "_pairs_impl.h"
-#undef REAL
-#undef UINT
-#undef EXP_MASK
-#undef QUIET_BIT
-#undef SUF
-#undef SQRT
-#undef ERFC
-#undef ERFC_EXP
-#undef LOG1P
+#include "_pairs_impl.h"  /* undefines its parameters at its end */

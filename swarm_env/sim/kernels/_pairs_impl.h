@@ -482,3 +482,13 @@ int FN(pairs_backward)(const double *prm, int64_t batch, int64_t n, int64_t m, c
 #undef LANES
 #undef PAD
 #undef FAR
+/* the instance's parameters, so that the next instance (or _step.c) defines them afresh */
+#undef REAL
+#undef UINT
+#undef EXP_MASK
+#undef QUIET_BIT
+#undef SUF
+#undef SQRT
+#undef ERFC
+#undef ERFC_EXP
+#undef LOG1P
